@@ -1,0 +1,154 @@
+"""Closed-loop simulation in process: the controller flies the model (Euler or RK4), no bus.
+
+This is the reference the CAN loop is compared against, and what ``cdpr-hil paper`` runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from cdpr_hil import model
+from cdpr_hil.config import RigConfig
+from cdpr_hil.goals import Goal
+from cdpr_hil.nmpc import NmpcController, make_backend
+from cdpr_hil.ocp import Ocp, OcpSpec
+
+PLANTS = ("euler", "rk4")
+
+
+@dataclass
+class ClosedLoopResult:
+    """Samples k = 0..K (states, goals) and steps k = 0..K−1 (torques, rates, jerk, solver)."""
+
+    times_s: np.ndarray
+    states: np.ndarray
+    goals_m: np.ndarray
+    torque_nm: np.ndarray
+    torque_rate_nmps: np.ndarray
+    jerk_mps3: np.ndarray
+    solve_s: np.ndarray
+    iterations: np.ndarray
+    success: np.ndarray
+    fallback: np.ndarray
+    summary: dict
+
+
+def percentiles_ms(seconds: np.ndarray) -> dict[str, float]:
+    ms = np.asarray(seconds, dtype=float) * 1e3
+    if ms.size == 0:
+        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
+    return {"p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
+
+
+def plant_step(
+    cfg: RigConfig, plant: str, state: np.ndarray, torque_nm: np.ndarray, step_s: float
+) -> np.ndarray:
+    if plant == "euler":
+        return model.euler_step(cfg, state, torque_nm, step_s)
+    if plant == "rk4":
+        return model.rk4_step(cfg, state, torque_nm, step_s, substeps=4)
+    raise ValueError(f"unknown plant {plant!r}: use one of {', '.join(PLANTS)}")
+
+
+def hover_start(cfg: RigConfig, position_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """At rest at ``position_m`` (default: home), holding with the static tension distribution."""
+    p = np.asarray(cfg.home.position_m if position_m is None else position_m, dtype=float)
+    hold = model.static_tension_distribution(cfg, p)
+    return np.concatenate([p, np.zeros(3)]), hold.torque_nm
+
+
+def summarize(ocp: Ocp, r: ClosedLoopResult) -> dict:
+    """The summary keys of the foundation issue, computed from the plant's trajectory."""
+    w = ocp.spec.weights
+    tracked = np.asarray(w.alpha) > 0.0
+    err = (r.states[1:, :3] - r.goals_m[1:])[:, tracked]
+    cost = 0.0
+    s_prev_accel = None
+    torque_prev = np.vstack([r.torque_nm[:1] - r.torque_rate_nmps[:1] * ocp.step_s, r.torque_nm[:-1]])
+    for k in range(len(r.torque_nm)):
+        s = ocp.initial_state(r.states[k], torque_prev[k])
+        if ocp.carries_accel and s_prev_accel is not None:
+            s[-3:] = s_prev_accel
+        cost += float(np.sum(np.asarray(ocp.residual(s, r.torque_rate_nmps[k], r.goals_m[k])) ** 2))
+        s_prev_accel = np.asarray(ocp.model.accel(r.states[k, :3], r.torque_nm[k])).ravel()
+    s_end = ocp.initial_state(r.states[-1], r.torque_nm[-1])
+    cost += float(np.sum(np.asarray(ocp.terminal_residual(s_end, r.goals_m[-1])) ** 2))
+    return {
+        "variant": ocp.spec.variant,
+        "horizon": ocp.horizon,
+        "step_s": ocp.step_s,
+        "steps": len(r.torque_nm),
+        "duration_s": float(r.times_s[-1]),
+        "rms_position_error_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
+        "max_abs_jerk_mps3": float(np.max(np.abs(r.jerk_mps3))),
+        "torque_nm": {"min": float(r.torque_nm.min()), "max": float(r.torque_nm.max())},
+        "max_abs_torque_rate_nmps": float(np.max(np.abs(r.torque_rate_nmps))),
+        "z_m": {"min": float(r.states[:, 2].min()), "max": float(r.states[:, 2].max())},
+        "solve_ms": percentiles_ms(r.solve_s),
+        "iterations": {"p50": float(np.median(r.iterations)), "max": int(np.max(r.iterations))},
+        "solver_failures": int(np.sum(~r.success)),
+        "closed_loop_cost": cost,
+    }
+
+
+def simulate(
+    cfg: RigConfig,
+    spec: OcpSpec,
+    goal: Goal,
+    duration_s: float,
+    solver: str = "ipopt",
+    plant: str = "euler",
+    start_m: np.ndarray | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    solver_options: dict | None = None,
+    ocp: Ocp | None = None,
+) -> ClosedLoopResult:
+    """Fly ``goal`` for ``duration_s`` with the NMPC of ``spec`` on the chosen plant."""
+    if plant not in PLANTS:
+        raise ValueError(f"unknown plant {plant!r}: use one of {', '.join(PLANTS)}")
+    ocp = ocp or Ocp(cfg, spec)
+    backend = make_backend(solver, ocp, **(solver_options or {}))
+    controller = NmpcController(ocp, backend, goal)
+    h = spec.step_s
+    steps = int(round(duration_s / h))
+    state, torque = hover_start(cfg, start_m)
+    n = cfg.rig.n_winches
+    states = np.zeros((steps + 1, 6))
+    states[0] = state
+    torques = np.zeros((steps, n))
+    rates = np.zeros((steps, n))
+    jerks = np.zeros((steps, 3))
+    solve_s = np.zeros(steps)
+    iters = np.zeros(steps, dtype=int)
+    success = np.zeros(steps, dtype=bool)
+    fallback = np.zeros(steps, dtype=bool)
+    for k in range(steps):
+        cmd = controller.step(k * h, state, torque)
+        jerks[k] = model.jerk(cfg, state[:3], state[3:], cmd.torque_nm, cmd.torque_rate_nmps)
+        torques[k], rates[k] = cmd.torque_nm, cmd.torque_rate_nmps
+        solve_s[k], iters[k], success[k], fallback[k] = cmd.solve_s, cmd.iterations, cmd.success, cmd.fallback
+        state = plant_step(cfg, plant, state, cmd.torque_nm, h)
+        torque = cmd.torque_nm
+        states[k + 1] = state
+        if progress is not None:
+            progress(k + 1, steps)
+    times = h * np.arange(steps + 1)
+    result = ClosedLoopResult(
+        times_s=times,
+        states=states,
+        goals_m=goal.positions(times),
+        torque_nm=torques,
+        torque_rate_nmps=rates,
+        jerk_mps3=jerks,
+        solve_s=solve_s,
+        iterations=iters,
+        success=success,
+        fallback=fallback,
+        summary={},
+    )
+    result.summary = summarize(ocp, result)
+    result.summary.update({"solver": backend.name, "plant": plant, "goal": goal.name})
+    return result

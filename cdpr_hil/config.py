@@ -1,0 +1,278 @@
+"""Rig configuration: one frozen dataclass tree, loaded and validated in one place.
+
+The defaults are the paper's rig (sec. 4): four winches at the corners of a 1 m square at z = 0, a 2 kg
+point-mass payload, 5 cm winch drums, 10 N·m torque, 20 N·m/s torque rate, 20 m/s³ jerk, z in [-1, 0] m.
+
+A rig file is TOML with the sections and keys of these dataclasses (SI units in the key names)::
+
+    [rig]
+    mass_kg = 2.0
+    winch_radius_m = 0.05
+    gravity_mps2 = 9.81
+    winches_m = [[-0.5, -0.5, 0.0], [-0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0]]
+
+    [limits]
+    torque_min_nm = 0.0
+    torque_max_nm = 10.0
+    torque_rate_max_nmps = 20.0
+    jerk_max_mps3 = 20.0
+    z_min_m = -1.0
+    z_max_m = 0.0
+
+    [winch]
+    inertia_kgm2 = 0.0
+    viscous_nms = 0.0
+    coulomb_nm = 0.0
+
+    [encoder]
+    counts_per_rev = 16384
+
+    [home]
+    position_m = [0.0, 0.0, -0.5]
+
+Every section and key is optional (a missing one keeps the default); an unknown one is an error.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+Vec3 = tuple[float, float, float]
+
+
+class ConfigError(ValueError):
+    """A rig file or configuration value that cannot be used; the message names the key and the reason."""
+
+    def __init__(self, key: str, reason: str, source: str | None = None) -> None:
+        self.key = key
+        self.reason = reason
+        self.source = source
+        where = f"{source}: " if source else ""
+        super().__init__(f"{where}{key}: {reason}")
+
+
+@dataclass(frozen=True)
+class RigGeometry:
+    """Payload mass, drum radius, gravity and winch (cable exit point) positions in the world frame."""
+
+    mass_kg: float = 2.0
+    winch_radius_m: float = 0.05
+    gravity_mps2: float = 9.81
+    winches_m: tuple[Vec3, ...] = (
+        (-0.5, -0.5, 0.0),
+        (-0.5, 0.5, 0.0),
+        (0.5, -0.5, 0.0),
+        (0.5, 0.5, 0.0),
+    )
+
+    @property
+    def n_winches(self) -> int:
+        return len(self.winches_m)
+
+    @property
+    def winches_array(self) -> np.ndarray:
+        """Winch positions as an (n, 3) array, metres."""
+        return np.asarray(self.winches_m, dtype=float)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Actuator and workspace limits (paper eq. 9–13)."""
+
+    torque_min_nm: float = 0.0
+    torque_max_nm: float = 10.0
+    torque_rate_max_nmps: float = 20.0
+    jerk_max_mps3: float = 20.0
+    z_min_m: float = -1.0
+    z_max_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class WinchDynamics:
+    """Drum inertia and friction, reflected at the motor shaft; zero reproduces the paper exactly."""
+
+    inertia_kgm2: float = 0.0
+    viscous_nms: float = 0.0
+    coulomb_nm: float = 0.0
+
+
+@dataclass(frozen=True)
+class Encoder:
+    counts_per_rev: int = 16384
+
+
+@dataclass(frozen=True)
+class Home:
+    """The pose at which the encoders are homed (cable lengths known), and where a run starts."""
+
+    position_m: Vec3 = (0.0, 0.0, -0.5)
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    rig: RigGeometry = field(default_factory=RigGeometry)
+    limits: Limits = field(default_factory=Limits)
+    winch: WinchDynamics = field(default_factory=WinchDynamics)
+    encoder: Encoder = field(default_factory=Encoder)
+    home: Home = field(default_factory=Home)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    @property
+    def cable_length_per_count_m(self) -> float:
+        return 2.0 * math.pi * self.rig.winch_radius_m / self.encoder.counts_per_rev
+
+    def fingerprint(self) -> str:
+        """A stable text form of every value, for cache keys of generated solver code."""
+        return repr(self)
+
+
+_SECTIONS: dict[str, type] = {
+    "rig": RigGeometry,
+    "limits": Limits,
+    "winch": WinchDynamics,
+    "encoder": Encoder,
+    "home": Home,
+}
+
+
+def _as_float(key: str, value: Any) -> float:
+    # bool is an int in Python; a rig file saying `mass_kg = true` is a mistake, not 1 kg.
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(key, f"expected a number, got {type(value).__name__} {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ConfigError(key, f"must be finite, got {value}")
+    return value
+
+
+def _as_vec3(key: str, value: Any) -> Vec3:
+    if not isinstance(value, (list, tuple)) or len(value) != 3:
+        raise ConfigError(key, f"expected a list of 3 numbers [x, y, z], got {value!r}")
+    return tuple(_as_float(f"{key}[{i}]", v) for i, v in enumerate(value))  # type: ignore[return-value]
+
+
+def _coerce(section: str, name: str, default: Any, value: Any) -> Any:
+    key = f"{section}.{name}"
+    if name == "winches_m":
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(key, f"expected a list of [x, y, z] winch positions, got {value!r}")
+        return tuple(_as_vec3(f"{key}[{i}]", w) for i, w in enumerate(value))
+    if name == "position_m":
+        return _as_vec3(key, value)
+    if isinstance(default, int) and not isinstance(default, bool):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(key, f"expected an integer, got {type(value).__name__} {value!r}")
+        return value
+    return _as_float(key, value)
+
+
+def from_dict(data: dict[str, Any], source: str | None = None) -> RigConfig:
+    """Build a validated :class:`RigConfig` from a parsed TOML document."""
+    if not isinstance(data, dict):
+        raise ConfigError("<root>", "expected a table of sections", source)
+    sections: dict[str, Any] = {}
+    for section, table in data.items():
+        cls = _SECTIONS.get(section)
+        if cls is None:
+            raise ConfigError(section, f"unknown section (known: {', '.join(_SECTIONS)})", source)
+        if not isinstance(table, dict):
+            raise ConfigError(section, "expected a table", source)
+        defaults = cls()
+        known = {f.name for f in fields(cls)}
+        values = {}
+        for name, value in table.items():
+            if name not in known:
+                raise ConfigError(
+                    f"{section}.{name}", f"unknown key (known: {', '.join(sorted(known))})", source
+                )
+            try:
+                values[name] = _coerce(section, name, getattr(defaults, name), value)
+            except ConfigError as exc:
+                raise ConfigError(exc.key, exc.reason, source) from None
+        sections[section] = replace(defaults, **values)
+    try:
+        return RigConfig(**sections)
+    except ConfigError as exc:
+        raise ConfigError(exc.key, exc.reason, source) from None
+
+
+def load_rig(path: str | Path | None = None) -> RigConfig:
+    """Load a rig file; ``None`` gives the paper's rig."""
+    if path is None:
+        return RigConfig()
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError("<file>", f"cannot read rig file: {exc.strerror}", str(path)) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("<toml>", str(exc), str(path)) from None
+    return from_dict(data, source=str(path))
+
+
+def validate(cfg: RigConfig) -> None:
+    """Refuse a configuration the controller could not fly; raises :class:`ConfigError`."""
+    rig, lim, home = cfg.rig, cfg.limits, cfg.home
+    if rig.mass_kg <= 0.0:
+        raise ConfigError("rig.mass_kg", f"must be positive, got {rig.mass_kg}")
+    if rig.winch_radius_m <= 0.0:
+        raise ConfigError("rig.winch_radius_m", f"must be positive, got {rig.winch_radius_m}")
+    if rig.gravity_mps2 <= 0.0:
+        raise ConfigError("rig.gravity_mps2", f"must be positive (z points up), got {rig.gravity_mps2}")
+    if rig.n_winches < 4:
+        raise ConfigError(
+            "rig.winches_m", f"a suspended 3-DoF rig needs at least 4 winches, got {rig.n_winches}"
+        )
+    w = rig.winches_array
+    for i in range(rig.n_winches):
+        for j in range(i):
+            if np.linalg.norm(w[i] - w[j]) < 1e-6:
+                raise ConfigError(f"rig.winches_m[{i}]", f"coincides with winch {j}")
+    if lim.torque_min_nm < 0.0:
+        raise ConfigError(
+            "limits.torque_min_nm", f"cables cannot push: must be >= 0, got {lim.torque_min_nm}"
+        )
+    if lim.torque_max_nm <= lim.torque_min_nm:
+        raise ConfigError(
+            "limits.torque_max_nm",
+            f"must exceed torque_min_nm ({lim.torque_min_nm}), got {lim.torque_max_nm}",
+        )
+    for name in ("torque_rate_max_nmps", "jerk_max_mps3"):
+        if getattr(lim, name) <= 0.0:
+            raise ConfigError(f"limits.{name}", f"must be positive, got {getattr(lim, name)}")
+    if lim.z_max_m <= lim.z_min_m:
+        raise ConfigError("limits.z_max_m", f"must exceed z_min_m ({lim.z_min_m}), got {lim.z_max_m}")
+    for name in ("inertia_kgm2", "viscous_nms", "coulomb_nm"):
+        if getattr(cfg.winch, name) < 0.0:
+            raise ConfigError(f"winch.{name}", f"must be >= 0, got {getattr(cfg.winch, name)}")
+    if cfg.encoder.counts_per_rev <= 0:
+        raise ConfigError("encoder.counts_per_rev", f"must be positive, got {cfg.encoder.counts_per_rev}")
+
+    p = np.asarray(home.position_m)
+    if not lim.z_min_m <= p[2] <= lim.z_max_m:
+        raise ConfigError(
+            "home.position_m",
+            f"z = {p[2]} m is outside limits.z_min_m..z_max_m [{lim.z_min_m}, {lim.z_max_m}]",
+        )
+    if np.any(w[:, 2] <= p[2]):
+        raise ConfigError("rig.winches_m", "every winch must be above the home pose to suspend the payload")
+    # Imported here: model needs this module's dataclasses.
+    from cdpr_hil.model import static_tension_distribution
+
+    hold = static_tension_distribution(cfg, p)
+    if not hold.feasible:
+        raise ConfigError(
+            "home.position_m",
+            "the winches cannot hold the payload there within limits.torque_min_nm..torque_max_nm "
+            f"(least-violating torques {np.round(hold.torque_nm, 3).tolist()} N·m)",
+        )

@@ -1,0 +1,291 @@
+"""The NMPC controller: warm start, solve, fallback; and the IPOPT reference backend.
+
+``controller.step(t, state, torque_prev)`` has the same shape whether the plant is the in-process model,
+the virtual rig or the real one. A backend only has to turn ``(s⁰, stage goals, initial guess)`` into a
+:class:`SolveResult`; the controller owns everything the paper's sec. 4 says around the solve:
+
+- the goal seen over the horizon (held at its current value, or previewed),
+- the warm start: the previous plan shifted by one stage, its last input repeated,
+- the fallback when a solve fails: the previous successful plan's next input, counted, never hidden,
+- the limits: the applied torque is clamped to the torque and torque-rate boxes whatever the solver said.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import casadi as ca
+import numpy as np
+
+from cdpr_hil.goals import Goal
+from cdpr_hil.ocp import Ocp
+
+
+@dataclass
+class Plan:
+    """A trajectory over the horizon: states s⁰..s^N (N+1 × nx) and inputs u⁰..u^{N−1} (N × nu).
+
+    ``duals`` is backend-specific warm-start data (multipliers), shifted along with the plan.
+    """
+
+    states: np.ndarray
+    inputs: np.ndarray
+    duals: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def shifted(self, ocp: Ocp, s0: np.ndarray) -> Plan:
+        """The warm start for the next step: drop stage 0, repeat the last input, start at ``s0``."""
+        inputs = np.vstack([self.inputs[1:], self.inputs[-1:]])
+        last = np.asarray(ocp.dynamics(self.states[-1], self.inputs[-1])).ravel()
+        states = np.vstack([s0[None, :], self.states[2:], last[None, :]])
+        duals = {k: _shift_stages(v) for k, v in self.duals.items()}
+        return Plan(states, inputs, duals)
+
+
+def _shift_stages(a: np.ndarray) -> np.ndarray:
+    return np.concatenate([a[1:], a[-1:]], axis=0) if a.ndim >= 1 and len(a) > 1 else a
+
+
+@dataclass
+class SolveResult:
+    plan: Plan
+    success: bool
+    status: str
+    iterations: int
+    solve_s: float
+    qp_s: float = float("nan")
+
+
+class OcpSolverBackend(Protocol):
+    """What a solver backend provides; built from an :class:`Ocp` (see :func:`make_backend`)."""
+
+    name: str
+
+    def solve(self, s0: np.ndarray, goals_m: np.ndarray, guess: Plan) -> SolveResult: ...
+
+
+class IpoptBackend:
+    """The paper's solver: the whole horizon as one sparse NLP (multiple shooting), IPOPT with MUMPS,
+    exact Hessian, solved to convergence every step. The reference for every faster backend."""
+
+    name = "ipopt"
+
+    def __init__(self, ocp: Ocp, tol: float = 1e-8, max_iter: int = 500, warm_duals: bool = True) -> None:
+        self.ocp = ocp
+        self.warm_duals = warm_duals
+        n_stages, nx, nu, nc = ocp.horizon, ocp.nx, ocp.nu, ocp.n_path
+        s0 = ca.SX.sym("s0", nx)
+        goals = ca.SX.sym("goals", 3, n_stages)
+        us = [ca.SX.sym(f"u{k}", nu) for k in range(n_stages)]
+        ss = [ca.SX.sym(f"s{k + 1}", nx) for k in range(n_stages)]
+        states = [s0, *ss]
+        cost = 0
+        eqs, paths = [], []
+        for k in range(n_stages):
+            # Stage k's state terms are charged with the goal of stage k (k ≥ 1); see ocp.py.
+            g_k = goals[:, max(k - 1, 0)]
+            r = ocp.residual(states[k], us[k], g_k)
+            cost += ca.sumsqr(r)
+            eqs.append(states[k + 1] - ocp.dynamics(states[k], us[k]))
+            if nc:
+                paths.append(ocp.path(states[k], us[k]))
+        cost += ca.sumsqr(ocp.terminal_residual(states[-1], goals[:, n_stages - 1]))
+        w = ca.vertcat(*[ca.vertcat(us[k], ss[k]) for k in range(n_stages)])
+        g = ca.vertcat(*eqs, *paths)
+        nlp = {"x": w, "p": ca.vertcat(s0, ca.vec(goals)), "f": cost, "g": g}
+        opts = {
+            "print_time": False,
+            "error_on_fail": False,
+            "ipopt": {
+                "print_level": 0,
+                "sb": "yes",
+                "tol": tol,
+                "max_iter": max_iter,
+                "linear_solver": "mumps",
+            },
+        }
+        if warm_duals:
+            opts["ipopt"].update(
+                {
+                    "warm_start_init_point": "yes",
+                    "warm_start_bound_push": 1e-9,
+                    "warm_start_mult_bound_push": 1e-9,
+                    "mu_init": 1e-5,
+                }
+            )
+        self._solver = ca.nlpsol("nmpc_ipopt", "ipopt", nlp, opts)
+        self._solver_cold = (
+            ca.nlpsol(
+                "nmpc_ipopt_cold",
+                "ipopt",
+                nlp,
+                {**opts, "ipopt": {**opts["ipopt"], "warm_start_init_point": "no", "mu_init": 0.1}},
+            )
+            if warm_duals
+            else self._solver
+        )
+
+        # Bounds: inputs everywhere, the state box on states 1..N.
+        x_lb = np.full(nx, -np.inf)
+        x_ub = np.full(nx, np.inf)
+        x_lb[ocp.x_box_idx] = ocp.x_lb
+        x_ub[ocp.x_box_idx] = ocp.x_ub
+        self._lbw = np.tile(np.concatenate([ocp.u_lb, x_lb]), n_stages)
+        self._ubw = np.tile(np.concatenate([ocp.u_ub, x_ub]), n_stages)
+        self._lbg = np.concatenate([np.zeros(n_stages * nx), np.tile(ocp.path_lb, n_stages)])
+        self._ubg = np.concatenate([np.zeros(n_stages * nx), np.tile(ocp.path_ub, n_stages)])
+        self._n_eq = n_stages * nx
+        self._cold_next = True
+
+    def solve(self, s0: np.ndarray, goals_m: np.ndarray, guess: Plan) -> SolveResult:
+        ocp = self.ocp
+        n_stages, nx, nu = ocp.horizon, ocp.nx, ocp.nu
+        w0 = np.hstack([guess.inputs, guess.states[1:]]).ravel()
+        args = {
+            "x0": w0,
+            "p": np.concatenate([s0, np.asarray(goals_m).ravel()]),  # stage-major = vec(3 × N)
+            "lbx": self._lbw,
+            "ubx": self._ubw,
+            "lbg": self._lbg,
+            "ubg": self._ubg,
+        }
+        warm = self.warm_duals and not self._cold_next and "lam_x" in guess.duals
+        if warm:
+            args["lam_x0"] = guess.duals["lam_x"].ravel()
+            args["lam_g0"] = np.concatenate(
+                [guess.duals["lam_eq"].ravel(), guess.duals.get("lam_path", np.zeros((n_stages, 0))).ravel()]
+            )
+        solver = self._solver if warm else self._solver_cold
+        t0 = time.perf_counter()
+        sol = solver(**args)
+        solve_s = time.perf_counter() - t0
+        stats = solver.stats()
+        w = np.asarray(sol["x"]).ravel().reshape(n_stages, nu + nx)
+        lam_g = np.asarray(sol["lam_g"]).ravel()
+        plan = Plan(
+            states=np.vstack([s0[None, :], w[:, nu:]]),
+            inputs=w[:, :nu].copy(),
+            duals={
+                "lam_x": np.asarray(sol["lam_x"]).ravel().reshape(n_stages, nu + nx),
+                "lam_eq": lam_g[: self._n_eq].reshape(n_stages, nx),
+                "lam_path": lam_g[self._n_eq :].reshape(n_stages, ocp.n_path),
+            },
+        )
+        success = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
+        # A failed solve leaves multipliers that would poison the next warm start.
+        self._cold_next = not success
+        return SolveResult(
+            plan=plan,
+            success=success,
+            status=str(stats.get("return_status", "unknown")),
+            iterations=int(stats.get("iter_count", -1)),
+            solve_s=solve_s,
+        )
+
+
+BACKENDS = {"ipopt": IpoptBackend}
+
+
+def make_backend(name: str, ocp: Ocp, **options: object) -> OcpSolverBackend:
+    """A solver backend by name: ``ipopt`` (the paper's reference) or a registered fast backend."""
+    try:
+        cls = BACKENDS[name]
+    except KeyError:
+        raise ValueError(f"unknown solver {name!r}: use one of {', '.join(BACKENDS)}") from None
+    return cls(ocp, **options)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class Command:
+    """One controller step's output."""
+
+    torque_nm: np.ndarray  # to apply for the next step, within limits
+    torque_rate_nmps: np.ndarray  # (torque_nm − torque_prev) / h
+    plan: Plan | None  # the plan the torque comes from (the fresh one, or the fallback's old one)
+    success: bool  # this step's solve succeeded
+    fallback: bool  # the torque came from an earlier plan (or a hold) instead of this step's solve
+    status: str
+    iterations: int
+    solve_s: float
+    qp_s: float
+    goals_m: np.ndarray  # the stage goals the solver saw, (N, 3)
+
+
+class NmpcController:
+    """Warm-started NMPC on an :class:`Ocp` with any backend; ``step`` is one control period."""
+
+    def __init__(self, ocp: Ocp, backend: OcpSolverBackend, goal: Goal) -> None:
+        self.ocp = ocp
+        self.backend = backend
+        self.goal = goal
+        self.failures = 0
+        self.fallbacks = 0
+        self.steps = 0
+        self._plan: Plan | None = None  # last successful plan
+        self._plan_age = 0  # steps since it was computed
+
+    def stage_goals(self, t_s: float) -> np.ndarray:
+        """The goal at stages 1..N as the controller may know it (eq. 14 vs eq. 17)."""
+        n, h = self.ocp.horizon, self.ocp.step_s
+        if self.goal.preview:
+            return self.goal.positions(t_s + h * np.arange(1, n + 1))
+        return np.tile(self.goal.position(t_s), (n, 1))
+
+    def initial_guess(self, s0: np.ndarray) -> Plan:
+        if self._plan is not None:
+            return self._plan.shifted(self.ocp, s0)
+        # First step: hold the current torque; the states follow from it.
+        inputs = np.zeros((self.ocp.horizon, self.ocp.nu))
+        return Plan(self.ocp.rollout(s0, inputs), inputs)
+
+    def reset(self) -> None:
+        self._plan = None
+        self._plan_age = 0
+
+    def step(self, t_s: float, state: np.ndarray, torque_prev_nm: np.ndarray) -> Command:
+        ocp = self.ocp
+        self.steps += 1
+        s0 = ocp.initial_state(state, torque_prev_nm)
+        goals = self.stage_goals(t_s)
+        guess = self.initial_guess(s0)
+        if not (np.all(np.isfinite(s0)) and np.all(np.isfinite(goals))):
+            result = SolveResult(guess, False, "non-finite input", 0, 0.0)
+        else:
+            result = self.backend.solve(s0, goals, guess)
+        if result.success:
+            self._plan, self._plan_age = result.plan, 0
+            rate = result.plan.inputs[0]
+            plan, fallback = result.plan, False
+        else:
+            self.failures += 1
+            self.fallbacks += 1
+            plan, fallback = self._plan, True
+            if self._plan is not None and self._plan_age + 1 < ocp.horizon:
+                self._plan_age += 1
+                rate = self._plan.inputs[self._plan_age]
+            else:
+                rate = np.zeros(ocp.nu)  # no plan left: hold the torque
+        torque = clamp_torque(ocp, torque_prev_nm, torque_prev_nm + ocp.step_s * np.asarray(rate))
+        return Command(
+            torque_nm=torque,
+            torque_rate_nmps=(torque - torque_prev_nm) / ocp.step_s,
+            plan=plan,
+            success=result.success,
+            fallback=fallback,
+            status=result.status,
+            iterations=result.iterations,
+            solve_s=result.solve_s,
+            qp_s=result.qp_s,
+            goals_m=goals,
+        )
+
+
+def clamp_torque(ocp: Ocp, torque_prev_nm: np.ndarray, torque_nm: np.ndarray) -> np.ndarray:
+    """The configured torque box and the rate box around the previous torque, whatever asked for it."""
+    lim = ocp.cfg.limits
+    step = lim.torque_rate_max_nmps * ocp.step_s
+    t = np.asarray(torque_nm, dtype=float)
+    t = np.where(np.isfinite(t), t, torque_prev_nm)
+    t = np.clip(t, torque_prev_nm - step, torque_prev_nm + step)
+    return np.clip(t, lim.torque_min_nm, lim.torque_max_nm)
