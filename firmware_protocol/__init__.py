@@ -1,0 +1,104 @@
+"""The winch CAN protocol of cdpr-hil: one DBC (cdpr_protocol.dbc), this Python codec, a C codec.
+
+See README.md in this folder for the frames, the drive state machine and the safety rules.
+
+Public API::
+
+    ProtocolError(reason, frame_id, detail="")   .reason: Reason (a str enum: "unknown_id",
+        "bad_frame_type", "bad_dlc", "bad_crc", "stale_counter", "skipped_counter",
+        "out_of_range"), .frame_id: int | None
+    Sync(count)                                   controller -> all, count 0..255
+    NmtCommand(command: NmtCode, target_node=0, counter=0)   target 0 = every winch
+    TorqueCommand(node, torque_nm, counter=0)
+    EncoderFeedback(node, position_counts, velocity_counts_per_s, sync_count, counter=0)
+    Status(node, state: DriveState, errors: ErrorBits, bus_voltage_v, temperature_c, torque_nm, counter=0)
+    Emergency(node, error_code: int (EmcyCode), errors: ErrorBits, rx_rejected, counter=0)
+    DriveState, NmtCode, ErrorBits, FAULT_BITS, EmcyCode, EMCY_CODE_BY_BIT
+
+    encode(msg) -> can.Message                    fills the CRC; raises ProtocolError(out_of_range)
+    decode(frame: can.Message) -> message         raises ProtocolError, never anything else
+    decode_data(frame_id, data) -> message        the same for a bare id and payload
+    CounterTx().stamp(msg) -> msg                 sender: next counter of the message's CAN id
+    CounterRx(max_delta=1).check(msg)             receiver: raises stale_counter / skipped_counter
+    Receiver(max_delta=1).receive(frame) -> msg   decode + counter check + counts (.violations, .rejected)
+    frame_id(kind: FrameKind, node=0) -> int, message_frame_id(msg) -> int, node_ids() -> (1, ..., 8)
+    TORQUE_MIN_NM, TORQUE_MAX_NM, WATCHDOG_S, HEARTBEAT_PERIOD_S   read from the DBC
+    statemachine.after_nmt / after_fault / after_heartbeat / errors_after_clear
+    busload.bus_load(bitrate_bps, rate_hz, nodes) -> BusLoad (.load_fraction), busload.main(argv)
+"""
+
+from .codec import decode, decode_data, encode, message_frame_id
+from .counters import CounterRx, CounterTx, Receiver, is_fail_safe
+from .crc import crc8_autosar, frame_crc
+from .errors import ProtocolError, Reason
+from .frames import (
+    DBC_PATH,
+    FrameKind,
+    database,
+    frame_id,
+    message_attribute,
+    network_attribute,
+    node_ids,
+    signal_range,
+)
+from .messages import (
+    EMCY_CODE_BY_BIT,
+    FAULT_BITS,
+    DriveState,
+    EmcyCode,
+    Emergency,
+    EncoderFeedback,
+    ErrorBits,
+    NmtCode,
+    NmtCommand,
+    ProtocolMessage,
+    Status,
+    Sync,
+    TorqueCommand,
+)
+
+TORQUE_MIN_NM, TORQUE_MAX_NM = signal_range(FrameKind.TORQUE_COMMAND, "Torque")
+WATCHDOG_S = network_attribute("CdprWatchdogMs") / 1000.0
+HEARTBEAT_PERIOD_S = message_attribute(FrameKind.STATUS, "GenMsgCycleTime") / 1000.0
+MAX_NODES = len(node_ids())
+
+__all__ = [
+    "DBC_PATH",
+    "EMCY_CODE_BY_BIT",
+    "FAULT_BITS",
+    "HEARTBEAT_PERIOD_S",
+    "MAX_NODES",
+    "TORQUE_MAX_NM",
+    "TORQUE_MIN_NM",
+    "WATCHDOG_S",
+    "CounterRx",
+    "CounterTx",
+    "DriveState",
+    "EmcyCode",
+    "Emergency",
+    "EncoderFeedback",
+    "ErrorBits",
+    "FrameKind",
+    "NmtCode",
+    "NmtCommand",
+    "ProtocolError",
+    "ProtocolMessage",
+    "Reason",
+    "Receiver",
+    "Status",
+    "Sync",
+    "TorqueCommand",
+    "crc8_autosar",
+    "database",
+    "decode",
+    "decode_data",
+    "encode",
+    "frame_crc",
+    "frame_id",
+    "is_fail_safe",
+    "message_attribute",
+    "message_frame_id",
+    "network_attribute",
+    "node_ids",
+    "signal_range",
+]

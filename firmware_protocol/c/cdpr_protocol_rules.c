@@ -1,0 +1,228 @@
+/*
+ * cdpr_protocol_rules.c - see cdpr_protocol_rules.h.
+ *
+ * Per-node frames have identical layouts for nodes 1..CDPR_MAX_NODES (tests/protocol proves it
+ * from the DBC), so validation unpacks every node's frame with the node-1 functions.
+ */
+#include "cdpr_protocol_rules.h"
+
+#include "cdpr_protocol.h"
+
+/* Function bases of the CiA 301 style id scheme: id = base + node. */
+#define EMCY_BASE (CDPR_PROTOCOL_EMCY_N1_FRAME_ID - 1u)
+#define ENCODER_FB_BASE (CDPR_PROTOCOL_ENCODER_FB_N1_FRAME_ID - 1u)
+#define TORQUE_CMD_BASE (CDPR_PROTOCOL_TORQUE_CMD_N1_FRAME_ID - 1u)
+#define STATUS_BASE (CDPR_PROTOCOL_STATUS_N1_FRAME_ID - 1u)
+
+const char *cdpr_reason_name(enum cdpr_reason reason)
+{
+    switch (reason) {
+    case CDPR_OK: return "ok";
+    case CDPR_UNKNOWN_ID: return "unknown_id";
+    case CDPR_BAD_FRAME_TYPE: return "bad_frame_type";
+    case CDPR_BAD_DLC: return "bad_dlc";
+    case CDPR_BAD_CRC: return "bad_crc";
+    case CDPR_STALE_COUNTER: return "stale_counter";
+    case CDPR_SKIPPED_COUNTER: return "skipped_counter";
+    case CDPR_OUT_OF_RANGE: return "out_of_range";
+    }
+    return "invalid_reason";
+}
+
+static uint8_t crc8_update(uint8_t crc, uint8_t byte)
+{
+    unsigned bit;
+
+    crc ^= byte;
+    for (bit = 0u; bit < 8u; bit++) {
+        crc = (uint8_t)(((unsigned)crc << 1) ^ ((crc & 0x80u) != 0u ? 0x2Fu : 0u));
+    }
+    return crc;
+}
+
+uint8_t cdpr_crc8(const uint8_t *data, size_t len)
+{
+    uint8_t crc = 0xFFu;
+    size_t i;
+
+    for (i = 0u; i < len; i++) {
+        crc = crc8_update(crc, data[i]);
+    }
+    return (uint8_t)(crc ^ 0xFFu);
+}
+
+uint8_t cdpr_frame_crc(uint32_t frame_id, const uint8_t *data, size_t len)
+{
+    uint8_t crc = 0xFFu;
+    size_t i;
+
+    crc = crc8_update(crc, (uint8_t)(frame_id & 0xFFu));
+    crc = crc8_update(crc, (uint8_t)((frame_id >> 8) & 0xFFu));
+    for (i = 1u; i < len; i++) {
+        crc = crc8_update(crc, data[i]);
+    }
+    return (uint8_t)(crc ^ 0xFFu);
+}
+
+void cdpr_frame_seal(uint32_t frame_id, uint8_t *data, size_t len)
+{
+    if (len >= 1u) {
+        data[0] = cdpr_frame_crc(frame_id, data, len);
+    }
+}
+
+static bool in_node_range(uint32_t frame_id, uint32_t base, uint8_t *node_p)
+{
+    if (frame_id > base && frame_id <= base + CDPR_MAX_NODES) {
+        *node_p = (uint8_t)(frame_id - base);
+        return true;
+    }
+    return false;
+}
+
+enum cdpr_kind cdpr_frame_kind(uint32_t frame_id, bool is_extended, uint8_t *node_p)
+{
+    *node_p = 0u;
+    if (is_extended) {
+        return CDPR_KIND_NONE;
+    }
+    if (frame_id == CDPR_PROTOCOL_NMT_FRAME_ID) {
+        return CDPR_KIND_NMT;
+    }
+    if (frame_id == CDPR_PROTOCOL_SYNC_FRAME_ID) {
+        return CDPR_KIND_SYNC;
+    }
+    if (in_node_range(frame_id, EMCY_BASE, node_p)) {
+        return CDPR_KIND_EMCY;
+    }
+    if (in_node_range(frame_id, ENCODER_FB_BASE, node_p)) {
+        return CDPR_KIND_ENCODER_FB;
+    }
+    if (in_node_range(frame_id, TORQUE_CMD_BASE, node_p)) {
+        return CDPR_KIND_TORQUE_CMD;
+    }
+    if (in_node_range(frame_id, STATUS_BASE, node_p)) {
+        return CDPR_KIND_STATUS;
+    }
+    return CDPR_KIND_NONE;
+}
+
+static size_t frame_length(enum cdpr_kind kind)
+{
+    switch (kind) {
+    case CDPR_KIND_NMT: return CDPR_PROTOCOL_NMT_LENGTH;
+    case CDPR_KIND_SYNC: return CDPR_PROTOCOL_SYNC_LENGTH;
+    case CDPR_KIND_EMCY: return CDPR_PROTOCOL_EMCY_N1_LENGTH;
+    case CDPR_KIND_ENCODER_FB: return CDPR_PROTOCOL_ENCODER_FB_N1_LENGTH;
+    case CDPR_KIND_TORQUE_CMD: return CDPR_PROTOCOL_TORQUE_CMD_N1_LENGTH;
+    case CDPR_KIND_STATUS: return CDPR_PROTOCOL_STATUS_N1_LENGTH;
+    case CDPR_KIND_NONE: break;
+    }
+    return 0u;
+}
+
+/* Every signal of the frame within its DBC [min, max]; the generated checks are the DBC's. */
+static bool signals_in_range(enum cdpr_kind kind, const uint8_t *data, size_t len)
+{
+    switch (kind) {
+    case CDPR_KIND_NMT: {
+        struct cdpr_protocol_nmt_t m;
+        (void)cdpr_protocol_nmt_unpack(&m, data, len);
+        return cdpr_protocol_nmt_crc_is_in_range(m.crc) && cdpr_protocol_nmt_counter_is_in_range(m.counter) &&
+               cdpr_protocol_nmt_command_is_in_range(m.command) &&
+               cdpr_protocol_nmt_target_node_is_in_range(m.target_node);
+    }
+    case CDPR_KIND_SYNC: {
+        struct cdpr_protocol_sync_t m;
+        (void)cdpr_protocol_sync_unpack(&m, data, len);
+        return cdpr_protocol_sync_crc_is_in_range(m.crc) && cdpr_protocol_sync_count_is_in_range(m.count);
+    }
+    case CDPR_KIND_EMCY: {
+        struct cdpr_protocol_emcy_n1_t m;
+        (void)cdpr_protocol_emcy_n1_unpack(&m, data, len);
+        return cdpr_protocol_emcy_n1_crc_is_in_range(m.crc) && cdpr_protocol_emcy_n1_counter_is_in_range(m.counter) &&
+               cdpr_protocol_emcy_n1_error_code_is_in_range(m.error_code) &&
+               cdpr_protocol_emcy_n1_errors_is_in_range(m.errors) &&
+               cdpr_protocol_emcy_n1_rx_rejected_is_in_range(m.rx_rejected);
+    }
+    case CDPR_KIND_ENCODER_FB: {
+        struct cdpr_protocol_encoder_fb_n1_t m;
+        (void)cdpr_protocol_encoder_fb_n1_unpack(&m, data, len);
+        return cdpr_protocol_encoder_fb_n1_crc_is_in_range(m.crc) &&
+               cdpr_protocol_encoder_fb_n1_counter_is_in_range(m.counter) &&
+               cdpr_protocol_encoder_fb_n1_position_is_in_range(m.position) &&
+               cdpr_protocol_encoder_fb_n1_velocity_is_in_range(m.velocity) &&
+               cdpr_protocol_encoder_fb_n1_sync_count_is_in_range(m.sync_count);
+    }
+    case CDPR_KIND_TORQUE_CMD: {
+        struct cdpr_protocol_torque_cmd_n1_t m;
+        (void)cdpr_protocol_torque_cmd_n1_unpack(&m, data, len);
+        return cdpr_protocol_torque_cmd_n1_crc_is_in_range(m.crc) &&
+               cdpr_protocol_torque_cmd_n1_counter_is_in_range(m.counter) &&
+               cdpr_protocol_torque_cmd_n1_torque_is_in_range(m.torque);
+    }
+    case CDPR_KIND_STATUS: {
+        struct cdpr_protocol_status_n1_t m;
+        (void)cdpr_protocol_status_n1_unpack(&m, data, len);
+        return cdpr_protocol_status_n1_crc_is_in_range(m.crc) &&
+               cdpr_protocol_status_n1_counter_is_in_range(m.counter) &&
+               cdpr_protocol_status_n1_state_is_in_range(m.state) &&
+               cdpr_protocol_status_n1_errors_is_in_range(m.errors) &&
+               cdpr_protocol_status_n1_torque_is_in_range(m.torque) &&
+               cdpr_protocol_status_n1_bus_voltage_is_in_range(m.bus_voltage) &&
+               cdpr_protocol_status_n1_temperature_is_in_range(m.temperature);
+    }
+    case CDPR_KIND_NONE: break;
+    }
+    return false;
+}
+
+enum cdpr_reason cdpr_frame_validate(uint32_t frame_id, bool is_extended, const uint8_t *data, size_t len)
+{
+    uint8_t node;
+    enum cdpr_kind kind = cdpr_frame_kind(frame_id, is_extended, &node);
+
+    if (kind == CDPR_KIND_NONE) {
+        return CDPR_UNKNOWN_ID;
+    }
+    if (len != frame_length(kind)) {
+        return CDPR_BAD_DLC;
+    }
+    if (data[0] != cdpr_frame_crc(frame_id, data, len)) {
+        return CDPR_BAD_CRC;
+    }
+    if (!signals_in_range(kind, data, len)) {
+        return CDPR_OUT_OF_RANGE;
+    }
+    return CDPR_OK;
+}
+
+enum cdpr_reason cdpr_counter_check(struct cdpr_counter_rx *rx, uint16_t value, uint16_t modulus,
+                                    uint16_t max_delta)
+{
+    uint16_t delta;
+    bool was_synced = rx->synced;
+    uint16_t last = rx->last;
+
+    rx->last = value;
+    rx->synced = true;
+    if (!was_synced) {
+        return CDPR_OK;
+    }
+    delta = (uint16_t)(((uint32_t)value + modulus - last) % modulus);
+    if (delta == 0u) {
+        return CDPR_STALE_COUNTER;
+    }
+    if (delta > max_delta) {
+        return CDPR_SKIPPED_COUNTER;
+    }
+    return CDPR_OK;
+}
+
+uint16_t cdpr_counter_next(uint16_t *tx, uint16_t modulus)
+{
+    uint16_t value = *tx;
+
+    *tx = (uint16_t)((value + 1u) % modulus);
+    return value;
+}

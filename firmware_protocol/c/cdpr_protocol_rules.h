@@ -1,0 +1,117 @@
+/*
+ * cdpr_protocol_rules.h - the checksum, counter and validity rules of the cdpr-hil winch protocol.
+ *
+ * Hand-written companion of the generated cdpr_protocol.{c,h} (from cdpr_protocol.dbc); the
+ * Python codec in firmware_protocol/ implements the same rules and tests/protocol checks that
+ * both agree on the shared vectors in firmware_protocol/test_vectors.json.
+ *
+ * Receiving a frame in the firmware:
+ *     reason = cdpr_frame_validate(id, is_extended, data, dlc);   id, DLC, CRC, signal ranges
+ *     if reason == CDPR_OK: unpack with the generated cdpr_protocol_<msg>_unpack(),
+ *         then reason = cdpr_counter_check(&rx[stream], msg.counter, CDPR_COUNTER_MODULUS, 1u);
+ *     a frame with reason != CDPR_OK is counted and never applied (NMT e-stop excepted for
+ *     counter errors, see README.md).
+ * Sending: fill the struct with counter = cdpr_counter_next(&tx[stream], modulus), pack with the
+ * generated cdpr_protocol_<msg>_pack(), then cdpr_frame_seal(id, data, dlc).
+ */
+#ifndef CDPR_PROTOCOL_RULES_H
+#define CDPR_PROTOCOL_RULES_H
+
+#include <stdbool.h>
+#include <stddef.h>
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define CDPR_MAX_NODES (8u)
+#define CDPR_COUNTER_MODULUS (16u)     /* the 4-bit Counter of every frame but SYNC */
+#define CDPR_SYNC_COUNT_MODULUS (256u) /* SYNC.Count is SYNC's counter */
+#define CDPR_WATCHDOG_MS_DEFAULT (50u) /* the DBC's CdprWatchdogMs */
+
+/* Status.Errors / Emcy.Errors bits (firmware_protocol.ErrorBits). */
+#define CDPR_ERR_WATCHDOG (1u << 0)
+#define CDPR_ERR_BAD_FRAME (1u << 1)
+#define CDPR_ERR_OVER_TORQUE (1u << 2)
+#define CDPR_ERR_ESTOP (1u << 3)
+#define CDPR_ERR_ENCODER_FAULT (1u << 4)
+#define CDPR_ERR_OVERTEMP (1u << 5)
+#define CDPR_ERR_UNDERVOLTAGE (1u << 6)
+#define CDPR_ERR_OVERVOLTAGE (1u << 7)
+#define CDPR_ERR_INTERNAL (1u << 8)
+/* The bits that force the FAULT state (firmware_protocol.FAULT_BITS). */
+#define CDPR_FAULT_BITS                                                                         \
+    (CDPR_ERR_WATCHDOG | CDPR_ERR_OVER_TORQUE | CDPR_ERR_ENCODER_FAULT | CDPR_ERR_OVERTEMP |    \
+     CDPR_ERR_UNDERVOLTAGE | CDPR_ERR_OVERVOLTAGE | CDPR_ERR_INTERNAL)
+
+/* Emcy.ErrorCode values (firmware_protocol.EmcyCode). */
+#define CDPR_EMCY_NONE (0x0000u)
+#define CDPR_EMCY_OVER_TORQUE (0x2300u)
+#define CDPR_EMCY_OVERVOLTAGE (0x3210u)
+#define CDPR_EMCY_UNDERVOLTAGE (0x3220u)
+#define CDPR_EMCY_OVERTEMP (0x4200u)
+#define CDPR_EMCY_INTERNAL (0x6000u)
+#define CDPR_EMCY_ENCODER_FAULT (0x7300u)
+#define CDPR_EMCY_WATCHDOG (0x8130u)
+#define CDPR_EMCY_BAD_FRAME (0x8200u)
+#define CDPR_EMCY_ESTOP (0x9000u)
+
+/* Why a frame is rejected; cdpr_reason_name() gives the names firmware_protocol.Reason uses. */
+enum cdpr_reason {
+    CDPR_OK = 0,
+    CDPR_UNKNOWN_ID,
+    CDPR_BAD_FRAME_TYPE,
+    CDPR_BAD_DLC,
+    CDPR_BAD_CRC,
+    CDPR_STALE_COUNTER,
+    CDPR_SKIPPED_COUNTER,
+    CDPR_OUT_OF_RANGE
+};
+
+enum cdpr_kind {
+    CDPR_KIND_NONE = 0,
+    CDPR_KIND_NMT,
+    CDPR_KIND_SYNC,
+    CDPR_KIND_EMCY,
+    CDPR_KIND_ENCODER_FB,
+    CDPR_KIND_TORQUE_CMD,
+    CDPR_KIND_STATUS
+};
+
+/* Receiver state of one counter stream (one per CAN id). Zero-initialised = nothing seen yet. */
+struct cdpr_counter_rx {
+    uint16_t last;
+    bool synced;
+};
+
+const char *cdpr_reason_name(enum cdpr_reason reason);
+
+/* CRC-8/AUTOSAR: poly 0x2F, init 0xFF, not reflected, final XOR 0xFF. */
+uint8_t cdpr_crc8(const uint8_t *data, size_t len);
+
+/* The frame checksum: CRC-8/AUTOSAR over the id (2 bytes, low first) and data[1..len-1]. */
+uint8_t cdpr_frame_crc(uint32_t frame_id, const uint8_t *data, size_t len);
+
+/* Write the checksum into data[0]; len >= 1. */
+void cdpr_frame_seal(uint32_t frame_id, uint8_t *data, size_t len);
+
+/* Kind and node (0 for NMT and SYNC) of an id; CDPR_KIND_NONE for ids outside the DBC. */
+enum cdpr_kind cdpr_frame_kind(uint32_t frame_id, bool is_extended, uint8_t *node_p);
+
+/* Every stateless check, in the Python codec's order: id, DLC, CRC, each signal's DBC range. */
+enum cdpr_reason cdpr_frame_validate(uint32_t frame_id, bool is_extended, const uint8_t *data, size_t len);
+
+/* Accept value after the stream's previous one or say why not; the value always becomes the
+ * new reference, so the stream resynchronises on the next frame. */
+enum cdpr_reason cdpr_counter_check(struct cdpr_counter_rx *rx, uint16_t value, uint16_t modulus,
+                                    uint16_t max_delta);
+
+/* The counter to send next on a stream (starting at 0), advancing it. */
+uint16_t cdpr_counter_next(uint16_t *tx, uint16_t modulus);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* CDPR_PROTOCOL_RULES_H */

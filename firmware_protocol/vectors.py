@@ -1,0 +1,162 @@
+"""The test vectors shared by the Python and the C codec (firmware_protocol/test_vectors.json).
+
+Every vector is computed by this Python codec; the C test harness must produce the same bytes
+from the same raw values, the same raw values from the same bytes, and the same rejection reason
+for every bad frame. The values come from a fixed LCG, not ``random``, so the file is the same on
+every Python version.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import can
+
+from .codec import decode, encode_raw, unpack_checked
+from .counters import counter_verdict
+from .crc import seal
+from .errors import ProtocolError
+from .frames import FrameSpec, all_specs, frame_id, node_ids
+
+FORMAT_VERSION = 1
+
+
+class _Lcg:
+    # Knuth's MMIX constants; only determinism matters here.
+    def __init__(self, seed: int) -> None:
+        self.state = seed
+
+    def below(self, n: int) -> int:
+        self.state = (self.state * 6364136223846793005 + 1442695040888963407) % (1 << 64)
+        return (self.state >> 33) % n
+
+    def between(self, lo: int, hi: int) -> int:
+        return lo + self.below(hi - lo + 1)
+
+
+def _outcome(frame_id_: int, data: bytes, extended: bool = False) -> dict[str, Any]:
+    entry: dict[str, Any] = {"id": frame_id_, "extended": extended, "data": data.hex()}
+    try:
+        decode(can.Message(arbitration_id=frame_id_, data=data, is_extended_id=extended))
+        spec, raw = unpack_checked(frame_id_, data)
+    except ProtocolError as exc:
+        return {**entry, "expect": exc.reason.value}
+    return {**entry, "expect": "ok", "kind": spec.kind.value, "node": spec.node, "raw": raw}
+
+
+def _payload_signals(spec: FrameSpec) -> list[str]:
+    return [s.name for s in spec.message.signals if s.name != "Crc"]
+
+
+def _valid_frames(rng: _Lcg) -> list[dict[str, Any]]:
+    out = []
+    for spec in all_specs():
+        names = _payload_signals(spec)
+        cases = {
+            "min": {n: spec.raw_limits[n][0] for n in names},
+            "max": {n: spec.raw_limits[n][1] for n in names},
+            "zero": {n: min(max(0, spec.raw_limits[n][0]), spec.raw_limits[n][1]) for n in names},
+        }
+        for i in range(3):
+            cases[f"random{i}"] = {n: rng.between(*spec.raw_limits[n]) for n in names}
+        for case, raw in cases.items():
+            data = encode_raw(spec.frame_id, raw)
+            entry = _outcome(spec.frame_id, data)
+            if entry["expect"] != "ok":
+                raise AssertionError(f"{spec.message.name} {case}: {entry['expect']}")
+            out.append({"name": f"{spec.message.name} {case}", **entry})
+    return out
+
+
+def _signal_bits(spec: FrameSpec, name: str) -> tuple[int, int]:
+    sig = spec.message.get_signal_by_name(name)
+    if sig.is_signed:
+        return -(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1
+    return 0, (1 << sig.length) - 1
+
+
+def _bad_frames(valid: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    out = []
+    first_of = {}
+    for entry in valid:
+        first_of.setdefault(entry["id"], entry)
+    for spec in all_specs():
+        good = bytes.fromhex(first_of[spec.frame_id]["data"])
+        name = spec.message.name
+        flipped_crc = bytes([good[0] ^ 0x01]) + good[1:]
+        flipped_last = good[:-1] + bytes([good[-1] ^ 0x80])
+        out.append({"name": f"{name} crc bit flipped", **_outcome(spec.frame_id, flipped_crc)})
+        out.append({"name": f"{name} payload bit flipped", **_outcome(spec.frame_id, flipped_last)})
+        out.append(
+            {"name": f"{name} one byte short", **_outcome(spec.frame_id, seal(spec.frame_id, good[:-1]))}
+        )
+        out.append(
+            {"name": f"{name} one byte long", **_outcome(spec.frame_id, seal(spec.frame_id, good + b"\0"))}
+        )
+        out.append({"name": f"{name} empty", **_outcome(spec.frame_id, b"")})
+        out.append({"name": f"{name} extended id", **_outcome(spec.frame_id, good, extended=True)})
+        # Every limited signal just outside its DBC range, everything else valid and the CRC right.
+        base = {n: v for n, v in first_of[spec.frame_id]["raw"].items() if n != "Crc"}
+        for sig in _payload_signals(spec):
+            lo, hi = spec.raw_limits[sig]
+            type_lo, type_hi = _signal_bits(spec, sig)
+            probes = {type_hi: "type max", type_lo: "type min", hi + 1: "above", lo - 1: "below"}
+            for raw, label in sorted(probes.items()):
+                if type_lo <= raw <= type_hi and not lo <= raw <= hi:
+                    data = encode_raw(spec.frame_id, {**base, sig: raw})
+                    out.append({"name": f"{name} {sig} {label} range", **_outcome(spec.frame_id, data)})
+    # A valid frame for one node on another node's id must fail the CRC.
+    nodes = node_ids()
+    for entry in valid:
+        if entry["node"] == nodes[0] and entry["name"].endswith(" max"):
+            kind = next(s.kind for s in all_specs() if s.frame_id == entry["id"])
+            other = frame_id(kind, nodes[1])
+            out.append(
+                {
+                    "name": f"{entry['name']} sent as node {nodes[1]}",
+                    **_outcome(other, bytes.fromhex(entry["data"])),
+                }
+            )
+    known = {s.frame_id for s in all_specs()}
+    for fid in (0x001, 0x07F, 0x100, 0x180, 0x200, 0x209, 0x280, 0x700, 0x709, 0x7FF):
+        if fid not in known:
+            out.append({"name": f"unknown id 0x{fid:03X}", **_outcome(fid, bytes(8))})
+    return out
+
+
+def _counter_sequences() -> list[dict[str, Any]]:
+    sequences = [
+        (16, 1, [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1]),
+        (16, 1, [3, 3, 4, 6, 7, 7, 7, 8, 15, 0, 2, 1, 2]),
+        (16, 1, [15, 0, 15, 0, 1]),
+        (16, 3, [0, 1, 3, 6, 7, 11, 12, 12, 13]),
+        (256, 1, [250, 251, 252, 253, 254, 255, 0, 1, 1, 2, 200, 201, 0]),
+        (256, 1, [0, 128, 129, 127, 128]),
+    ]
+    out = []
+    for modulus, max_delta, seq in sequences:
+        last = None
+        expect = []
+        for value in seq:
+            reason = counter_verdict(last, value, modulus, max_delta)
+            expect.append("ok" if reason is None else reason.value)
+            last = value
+        out.append({"modulus": modulus, "max_delta": max_delta, "sequence": seq, "expect": expect})
+    return out
+
+
+def build_vectors() -> dict[str, Any]:
+    """All vectors, as written to test_vectors.json."""
+    valid = _valid_frames(_Lcg(0xCD9F))
+    return {
+        "format": FORMAT_VERSION,
+        "crc": {
+            "algorithm": "CRC-8/AUTOSAR",
+            "poly": 0x2F,
+            "init": 0xFF,
+            "xorout": 0xFF,
+            "check_123456789": 0xDF,
+        },
+        "frames": valid + _bad_frames(valid),
+        "counters": _counter_sequences(),
+    }

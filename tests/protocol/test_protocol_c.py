@@ -1,0 +1,151 @@
+"""The C codec: generated code not stale, compiles warning-free, and agrees with Python byte for byte."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cantools
+import pytest
+
+import firmware_protocol as fp
+from firmware_protocol import codegen
+from firmware_protocol.frames import all_specs, spec_for_id
+
+HARNESS = Path(__file__).with_name("c_harness.c")
+CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
+
+
+def _compiler():
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        if os.environ.get("CI"):
+            pytest.fail("CI must provide a C compiler")
+        pytest.skip("no C compiler")
+    return cc
+
+
+@pytest.fixture(scope="module")
+def harness(tmp_path_factory):
+    exe = tmp_path_factory.mktemp("c") / "harness"
+    sources = [HARNESS, codegen.C_DIR / "cdpr_protocol.c", codegen.C_DIR / "cdpr_protocol_rules.c"]
+    result = subprocess.run(
+        [_compiler(), *CFLAGS, f"-I{codegen.C_DIR}", *map(str, sources), "-o", str(exe)],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 0, result.stderr
+    return exe
+
+
+def _run(exe, lines):
+    out = subprocess.run(
+        [str(exe)], input="\n".join(lines) + "\n", capture_output=True, text=True, check=True
+    )
+    answers = out.stdout.splitlines()
+    assert len(answers) == len(lines)
+    return answers
+
+
+@pytest.fixture(scope="module")
+def vectors():
+    return json.loads(codegen.VECTORS_PATH.read_text(encoding="utf-8"))
+
+
+def test_vectors_are_what_python_computes(vectors):
+    assert vectors == json.loads(codegen.vectors_text()), "run tools/gen_c_codec.py"
+
+
+def test_vectors_cover_every_frame_and_reason(vectors):
+    ok_ids = {v["id"] for v in vectors["frames"] if v["expect"] == "ok"}
+    assert ok_ids == {s.frame_id for s in all_specs()}
+    reasons = {v["expect"] for v in vectors["frames"]}
+    assert reasons == {"ok", "unknown_id", "bad_dlc", "bad_crc", "out_of_range"}
+    counter_reasons = {r for c in vectors["counters"] for r in c["expect"]}
+    assert counter_reasons == {"ok", "stale_counter", "skipped_counter"}
+
+
+def _expected_decode(vector):
+    if vector["expect"] != "ok":
+        return vector["expect"]
+    spec = spec_for_id(vector["id"])
+    signals = " ".join(f"{s.name}={vector['raw'][s.name]}" for s in spec.message.signals)
+    return f"ok {vector['kind']} {vector['node']} {signals}"
+
+
+def test_c_decodes_and_rejects_like_python(harness, vectors):
+    frames = vectors["frames"]
+    lines = [f"F {v['id']} {int(v['extended'])} {v['data'] or '-'}" for v in frames]
+    got = _run(harness, lines)
+    mismatches = [
+        (v["name"], want, have)
+        for v, want, have in zip(frames, map(_expected_decode, frames), got, strict=True)
+        if want != have
+    ]
+    assert not mismatches
+
+
+def test_c_packs_the_same_bytes_as_python(harness, vectors):
+    frames = [v for v in vectors["frames"] if v["expect"] == "ok"]
+    lines = []
+    for v in frames:
+        spec = spec_for_id(v["id"])
+        values = [str(v["raw"][s.name]) for s in spec.message.signals if s.name != "Crc"]
+        lines.append(f"P {v['id']} {' '.join(values)}")
+    got = _run(harness, lines)
+    assert [(v["name"], v["data"]) for v in frames] == [
+        (v["name"], h) for v, h in zip(frames, got, strict=True)
+    ]
+
+
+def test_c_counter_rules_match_python(harness, vectors):
+    seqs = vectors["counters"]
+    lines = [f"C {c['modulus']} {c['max_delta']} {' '.join(map(str, c['sequence']))}" for c in seqs]
+    assert _run(harness, lines) == [" ".join(c["expect"]) for c in seqs]
+
+
+def test_c_constants_match_python():
+    text = (codegen.C_DIR / "cdpr_protocol_rules.h").read_text(encoding="utf-8")
+    defines = {
+        name: int(value, 0) << int(shift or 0)
+        for name, value, shift in re.findall(
+            r"#define (CDPR_\w+) \((0x[0-9A-Fa-f]+|\d+)u(?: << (\d+))?\)", text
+        )
+    }
+    for bit in fp.ErrorBits:
+        if bit.name != "NONE":
+            assert defines[f"CDPR_ERR_{bit.name}"] == bit.value
+    for code in fp.EmcyCode:
+        assert defines[f"CDPR_EMCY_{code.name}"] == code.value
+    assert defines["CDPR_MAX_NODES"] == fp.MAX_NODES
+    assert defines["CDPR_WATCHDOG_MS_DEFAULT"] == fp.network_attribute("CdprWatchdogMs")
+    assert defines["CDPR_COUNTER_MODULUS"] == spec_for_id(fp.frame_id(fp.FrameKind.STATUS, 1)).counter_modulus
+    assert defines["CDPR_SYNC_COUNT_MODULUS"] == spec_for_id(fp.frame_id(fp.FrameKind.SYNC)).counter_modulus
+
+
+def test_generated_c_is_not_stale():
+    expected = codegen.generate_c_sources()
+    digest = codegen.dbc_sha256()
+    for name, text in expected.items():
+        current = (codegen.C_DIR / name).read_text(encoding="utf-8")
+        # Version-independent: the checked-in code was generated from this very DBC.
+        assert f"sha256 {digest}" in current, f"{name} is stale: run tools/gen_c_codec.py"
+        recorded = current.split("generated by cantools version ", 1)[1].split()[0]
+        if recorded == cantools.__version__:
+            assert current == text, f"{name} is stale: run tools/gen_c_codec.py"
+
+
+def test_regeneration_tool_reports_up_to_date():
+    tool = Path(__file__).parents[2] / "tools" / "gen_c_codec.py"
+    result = subprocess.run([sys.executable, str(tool), "--check"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_readme_tables_are_not_stale():
+    text = codegen.README_PATH.read_text(encoding="utf-8")
+    assert text == codegen.fill_readme(text), "run tools/gen_c_codec.py"
