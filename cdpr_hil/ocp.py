@@ -73,6 +73,12 @@ class OcpSpec:
     horizon: int = 100
     step_s: float = 0.01
     weights: Weights = field(default_factory=Weights)
+    # Exact-penalty softening of the state constraints (the height, eq. 11, and the jerk bound, eq. 13):
+    # an L1 weight per unit of violation (m, m/s³) larger than any multiplier seen on the paper's cases,
+    # so the solution is the hard one wherever that is feasible, and a disturbed or short-sighted plan
+    # degrades gracefully instead of failing (see README). ``None`` keeps them hard, as printed.
+    z_slack_weight: float | None = 1e6
+    jerk_slack_weight: float | None = 1e4
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -81,6 +87,10 @@ class OcpSpec:
             raise ValueError(f"horizon must be at least 2 stages, got {self.horizon}")
         if not (self.step_s > 0.0 and math.isfinite(self.step_s)):
             raise ValueError(f"step_s must be positive, got {self.step_s}")
+        for name in ("z_slack_weight", "jerk_slack_weight"):
+            value = getattr(self, name)
+            if value is not None and not value > 0.0:
+                raise ValueError(f"{name} must be positive or None, got {value}")
 
     @property
     def jerk_cost(self) -> str | None:
@@ -126,6 +136,9 @@ class Ocp:
     - ``residual(s, u, g) -> r`` (stages 0..N−1) and ``terminal_residual(s, g) -> r_N``
     - ``path(s, u) -> c`` with bounds ``path_lb``/``path_ub`` (the jerk bound; empty where there is none)
     - boxes: ``u_lb``/``u_ub`` on every input; ``x_box_idx`` with ``x_lb``/``x_ub`` on states 1..N
+    - softening: ``x_soft`` (a mask over ``x_box_idx``) and ``path_soft`` with L1 weights
+      ``x_slack_weight``/``path_slack_weight`` per unit of violation (0 where hard). Torque and torque-rate
+      boxes are never soft: holding the torque (u = 0) always satisfies them.
     """
 
     def __init__(self, cfg: RigConfig, spec: OcpSpec) -> None:
@@ -191,6 +204,11 @@ class Ocp:
         self.x_box_idx = np.array([2, *range(6, 6 + n)], dtype=np.int32)
         self.x_lb = np.array([lim.z_min_m, *[lim.torque_min_nm] * n])
         self.x_ub = np.array([lim.z_max_m, *[lim.torque_max_nm] * n])
+        self.x_soft = np.array([spec.z_slack_weight is not None] + [False] * n)
+        self.x_slack_weight = np.where(self.x_soft, spec.z_slack_weight or 0.0, 0.0)
+        path_soft = spec.jerk_slack_weight is not None
+        self.path_soft = np.full(self.n_path, path_soft)
+        self.path_slack_weight = np.full(self.n_path, spec.jerk_slack_weight if path_soft else 0.0)
 
     @property
     def n_path(self) -> int:
