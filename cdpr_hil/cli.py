@@ -31,6 +31,45 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_sim(args: argparse.Namespace) -> int:
+    import json
+
+    from cdpr_hil.closed_loop import simulate
+    from cdpr_hil.config import load_rig
+    from cdpr_hil.goals import goal_from_name
+    from cdpr_hil.ocp import OcpSpec
+
+    cfg = load_rig(args.rig)
+    goal = goal_from_name(args.scenario, start_m=cfg.home.position_m)
+    variant = args.variant or ("analytic-jerk" if not goal.preview else "dynamic")
+    if variant == "dynamic":
+        spec = OcpSpec.dynamic("circle" if args.scenario == "circle" else "point-to-point")
+    else:
+        spec = OcpSpec.aerial(variant)
+    if args.horizon:
+        spec = spec.with_(horizon=args.horizon)
+
+    def progress(k: int, total: int) -> None:
+        if k % max(1, total // 20) == 0 or k == total:
+            print(f"\r  {k}/{total} steps", end="", file=sys.stderr, flush=True)
+
+    r = simulate(cfg, spec, goal, args.duration, solver=args.solver, plant=args.plant, progress=progress)
+    print(file=sys.stderr)
+    s = r.summary
+    print(
+        f"{goal.name} with {spec.variant} ({s['solver']}, {s['plant']} plant): {s['steps']} steps, "
+        f"RMS error {s['rms_position_error_m']:.4f} m, max |jerk| {s['max_abs_jerk_mps3']:.1f} m/s³, "
+        f"torque {s['torque_nm']['min']:.3f}..{s['torque_nm']['max']:.3f} N·m, "
+        f"solve p50/p99 {s['solve_ms']['p50']:.1f}/{s['solve_ms']['p99']:.1f} ms, "
+        f"failures {s['solver_failures']}"
+    )
+    if args.summary:
+        args.summary.parent.mkdir(parents=True, exist_ok=True)
+        args.summary.write_text(json.dumps(s, indent=2) + "\n")
+        print(f"wrote {args.summary}")
+    return EXIT_OK
+
+
 def _cmd_protocol(args: argparse.Namespace) -> int:
     from firmware_protocol import busload
 
@@ -55,6 +94,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="seconds per case (default: the paper's 5 s)")
     _add_rig(p)
     p.set_defaults(func=_cmd_paper)
+
+    from cdpr_hil.nmpc import BACKENDS
+    from cdpr_hil.ocp import VARIANTS
+
+    p = sub.add_parser("sim", help="fly a scenario with the NMPC on the simulated rig")
+    p.add_argument(
+        "--scenario", default="figure8", help="figure8, circle, point-to-point or a t,x,y,z CSV file"
+    )
+    p.add_argument("--variant", choices=VARIANTS, default=None, help="controller (default by scenario)")
+    p.add_argument("--solver", choices=list(BACKENDS), default="ipopt", help="solver backend")
+    p.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
+    p.add_argument("--horizon", type=int, default=None, help="override the horizon N")
+    p.add_argument("--plant", choices=["euler", "rk4"], default="rk4", help="plant integrator")
+    p.add_argument("--summary", type=Path, default=None, help="write the run summary as JSON")
+    _add_rig(p)
+    p.set_defaults(func=_cmd_sim)
 
     try:
         from firmware_protocol import busload

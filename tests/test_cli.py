@@ -1,0 +1,68 @@
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from cdpr_hil.cli import EXIT_USAGE, main
+from cdpr_hil.config import RigConfig, load_rig
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_shipped_rig_file_is_the_default() -> None:
+    assert load_rig(REPO / "cdpr_hil" / "rigs" / "paper.toml") == RigConfig()
+
+
+def test_paper_command_writes_metrics_figures_and_table(tmp_path: Path) -> None:
+    out = tmp_path / "paper"
+    rc = main(
+        [
+            "paper",
+            "--out",
+            str(out),
+            "--case",
+            "aerial-no-jerk",
+            "--case",
+            "dynamic-circle",
+            "--duration",
+            "0.04",
+        ]
+    )
+    assert rc == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert list(metrics) == ["aerial-no-jerk", "dynamic-circle"]
+    keys = {
+        "rms_position_error_m",
+        "max_abs_jerk_mps3",
+        "torque_nm",
+        "max_abs_torque_rate_nmps",
+        "z_m",
+        "solve_ms",
+        "solver_failures",
+        "steps",
+        "closed_loop_cost",
+    }
+    for summary in metrics.values():
+        assert keys <= set(summary)
+        assert set(summary["solve_ms"]) == {"p50", "p99", "max"}
+    assert metrics["aerial-no-jerk"]["steps"] == 4 and metrics["dynamic-circle"]["steps"] == 8
+    for name in metrics:
+        assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| aerial-no-jerk |" in (out / "metrics.md").read_text()
+
+
+def test_bad_rig_file_is_a_usage_error(tmp_path: Path, capsys) -> None:
+    rig = tmp_path / "bad.toml"
+    rig.write_text("[rig]\nmass_kg = -1\n")
+    assert main(["paper", "--out", str(tmp_path), "--rig", str(rig)]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "rig.mass_kg" in err and "must be positive" in err
+
+
+def test_module_entry_point_and_help() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "cdpr_hil", "--help"], capture_output=True, text=True, check=True
+    ).stdout
+    assert "paper" in out and "protocol" in out
