@@ -1,0 +1,1252 @@
+"""A small typed ctypes binding to HPIPM's OCP-QP interior-point solver, from the casadi 3.8.2 wheel.
+
+The QP (HPIPM's convention, stage k = 0..N)::
+
+    min  Σ_k ½[u;x]ᵀ[R S; Sᵀ Q][u;x] + rᵀu + qᵀx + ½ slᵀZl sl + zlᵀsl + ½ suᵀZu su + zuᵀsu
+    s.t. x_{k+1} = A_k x_k + B_k u_k + b_k                         (k < N)
+         lbu ≤ u[idxbu] ≤ ubu,  lbx ≤ x[idxbx] ≤ ubx,  lg ≤ C x + D u ≤ ug
+         a softened constraint i (idxs) is relaxed to  l_i − sl_j ≤ · ≤ u_i + su_j,  sl, su ≥ 0
+
+S is nu × nx (the cross term is uᵀ S x); Q and R must be symmetric (HPIPM reads one triangle); Zl, Zu
+(≥ 0) are the diagonals of the slack Hessians. A stage's constraints are numbered as HPIPM does:
+[u boxes (nbu) | x boxes (nbx) | general (ng)]; ``idxs`` indexes that list. Infinite bounds are allowed:
+HPIPM gets 0 there and a 0 in its constraint mask.
+
+Everything (dims, QP, solution, IPM argument and workspace) is allocated once in the constructor; a solve
+only copies NumPy buffers into HPIPM (one ``d_ocp_qp_set_all_rowmaj`` call, or the per-field setters) and
+runs the IPM. The solution's iterate (x, u, slacks, π, λ, t) can be shifted by one stage in place and used
+as HPIPM's warm start (``warm_start=2``, or 1 for the primal part only).
+
+Two properties of this HPIPM build worth knowing (measured in tests/test_hpipm.py, tools/bench_hpipm.py):
+its full warm start lifts every λ and t below 0.1 to 0.1, so it pays near a steady state but not while the
+solution moves (then a cold or primal start is as fast or faster); and it reports status 1 (max_iter) when
+it converges exactly at the last allowed iteration.
+
+What this module does beyond HPIPM's public API, and how it is guarded:
+
+- ``d_ocp_qp_set_all_rowmaj`` takes 27 pointers in this build (``idxs_rev`` after ``idxs``); casadi
+  3.8.2's own HPIPM plugin calls it that way. The casadi version is pinned at load, and the constructor
+  reads every pushed field back through the public getters once (``self_check``).
+- HPIPM has no setter or getter for the IPM's inequality slacks ``t``, which a full warm start needs. The
+  shift writes the iterate through ``struct d_ocp_qp_sol``'s vectors (``ux, pi, lam, t``, BLASFEO
+  ``dvec``s). The constructor checks that layout (struct size, pointers inside our own buffer, vector
+  sizes and contiguity) and that raw reads agree with the public getters; any mismatch raises
+  :class:`HpipmUnavailable` before anything is written.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import os
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "REQUIRED_CASADI_VERSION",
+    "HpipmSolveError",
+    "HpipmUnavailable",
+    "OcpQpDims",
+    "OcpQpSolver",
+    "SolveStats",
+    "STATUS_NAMES",
+]
+
+REQUIRED_CASADI_VERSION = "3.8.2"
+
+Mode = Literal["speed_abs", "speed", "balance", "robust"]
+WarmStart = Literal["full", "primal"] | bool
+Refresh = Literal["bulk", "fields"]
+
+_MODES: dict[str, int] = {"speed_abs": 0, "speed": 1, "balance": 2, "robust": 3}
+STATUS_NAMES: dict[int, str] = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan"}
+
+
+class HpipmUnavailable(RuntimeError):
+    """The HPIPM library cannot be used safely: wrong casadi, missing file or symbol, unexpected layout."""
+
+
+class HpipmSolveError(RuntimeError):
+    """A solve ended with a non-success status (raised only when asked to)."""
+
+    def __init__(self, stats: SolveStats) -> None:
+        super().__init__(
+            f"HPIPM status {stats.status} ({stats.status_name}) after {stats.iterations} iterations"
+        )
+        self.stats = stats
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Library loading
+# ---------------------------------------------------------------------------------------------------------
+
+_P = ctypes.c_void_p
+_I = ctypes.c_int
+_SZ = ctypes.c_size_t
+
+# (restype, argtypes). Every pointer is passed as an address (int) so no ctypes object is built per call.
+_SIGNATURES: dict[str, tuple[type | None, list[type]]] = {
+    "d_ocp_qp_dim_strsize": (_SZ, []),
+    "d_ocp_qp_dim_memsize": (_SZ, [_I]),
+    "d_ocp_qp_dim_create": (None, [_I, _P, _P]),
+    **{f"d_ocp_qp_dim_set_{n}": (None, [_I, _I, _P]) for n in ("nx", "nu", "nbx", "nbu", "ng", "ns")},
+    **{f"d_ocp_qp_dim_get_{n}": (None, [_P, _I, _P]) for n in ("nx", "nu", "nbx", "nbu", "ng", "ns")},
+    "d_ocp_qp_strsize": (_SZ, []),
+    "d_ocp_qp_memsize": (_SZ, [_P]),
+    "d_ocp_qp_create": (None, [_P, _P, _P]),
+    "d_ocp_qp_set_all_rowmaj": (None, [_P] * 27),
+    **{
+        f"d_ocp_qp_set_{n}": (None, [_I, _P, _P])
+        for n in (
+            "A", "B", "b", "Q", "S", "R", "q", "r", "idxbx", "lbx", "ubx", "idxbu", "lbu", "ubu",
+            "C", "D", "lg", "ug", "Zl", "Zu", "zl", "zu", "idxs_rev", "lls", "lus",
+            "lbx_mask", "ubx_mask", "lbu_mask", "ubu_mask", "lg_mask", "ug_mask",
+        )
+    },
+    **{
+        f"d_ocp_qp_get_{n}": (None, [_I, _P, _P])
+        for n in (
+            "A", "B", "b", "Q", "S", "R", "q", "r", "idxb", "lbx", "ubx", "lbu", "ubu",
+            "C", "D", "lg", "ug", "Zl", "Zu", "zl", "zu", "idxs_rev", "lls", "lus",
+            "lbx_mask", "ubx_mask", "lbu_mask", "ubu_mask", "lg_mask", "ug_mask",
+        )
+    },
+    "d_ocp_qp_sol_strsize": (_SZ, []),
+    "d_ocp_qp_sol_memsize": (_SZ, [_P]),
+    "d_ocp_qp_sol_create": (None, [_P, _P, _P]),
+    **{
+        f"d_ocp_qp_sol_get_{n}": (None, [_I, _P, _P])
+        for n in (
+            "x", "u", "sl", "su", "pi", "lam_lbu", "lam_lbx", "lam_ubu", "lam_ubx", "lam_lg", "lam_ug",
+            "lam_ls", "lam_us",
+        )
+    },
+    "d_ocp_qp_ipm_arg_strsize": (_SZ, []),
+    "d_ocp_qp_ipm_arg_memsize": (_SZ, [_P]),
+    "d_ocp_qp_ipm_arg_create": (None, [_P, _P, _P]),
+    "d_ocp_qp_ipm_arg_set_default": (None, [_I, _P]),
+    **{
+        f"d_ocp_qp_ipm_arg_set_{n}": (None, [_P, _P])
+        for n in (
+            "iter_max", "tol_stat", "tol_eq", "tol_ineq", "tol_comp", "mu0", "reg_prim", "warm_start",
+            "ric_alg", "comp_res_exit", "comp_dual_sol_eq",
+        )
+    },
+    "d_ocp_qp_ipm_ws_strsize": (_SZ, []),
+    "d_ocp_qp_ipm_ws_memsize": (_SZ, [_P, _P]),
+    "d_ocp_qp_ipm_ws_create": (None, [_P, _P, _P, _P]),
+    "d_ocp_qp_ipm_solve": (None, [_P, _P, _P, _P]),
+    "d_ocp_qp_ipm_get_status": (None, [_P, _P]),
+    "d_ocp_qp_ipm_get_iter": (None, [_P, _P]),
+    **{f"d_ocp_qp_ipm_get_max_res_{n}": (None, [_P, _P]) for n in ("stat", "eq", "ineq", "comp")},
+}  # fmt: skip
+
+# Facts about this build's structs (HPIPM/BLASFEO headers), checked at run time before use.
+_SOL_STRSIZE = 56  # {dim*, ux*, pi*, lam*, t*, misc*, size_t memsize}
+_DVEC_SIZE = 32  # struct blasfeo_dvec {double *mem; double *pa; int m; int pm; int/size_t memsize}
+_DVEC_PA_OFFSET = 8
+_DVEC_M_OFFSET = 16
+
+
+class _Lib:
+    """The loaded HPIPM functions, typed."""
+
+    def __init__(self, cdll: ctypes.CDLL, path: str) -> None:
+        self.path = path
+        missing = [name for name in _SIGNATURES if not hasattr(cdll, name)]
+        if missing:
+            raise HpipmUnavailable(f"{path} lacks the symbols {', '.join(missing)}")
+        for name, (restype, argtypes) in _SIGNATURES.items():
+            f = getattr(cdll, name)
+            f.restype = restype
+            f.argtypes = argtypes
+            setattr(self, name, f)  # a plain attribute: the cheapest lookup on the hot path
+
+
+def _library_files(directory: str) -> tuple[str, str]:
+    for ext in (".so", ".dylib"):
+        hp = os.path.join(directory, "libhpipm" + ext)
+        if os.path.exists(hp):
+            return hp, os.path.join(directory, "libblasfeo" + ext)
+    raise HpipmUnavailable(f"no libhpipm.so in the casadi package directory {directory}")
+
+
+@functools.lru_cache(maxsize=1)
+def load_library() -> _Lib:
+    """Load HPIPM from the installed casadi wheel; raise :class:`HpipmUnavailable` if that is unsafe."""
+    try:
+        import casadi
+    except ImportError as exc:  # pragma: no cover - casadi is a hard dependency
+        raise HpipmUnavailable(f"casadi is not importable: {exc}") from exc
+    version = getattr(casadi, "__version__", "?")
+    if version != REQUIRED_CASADI_VERSION:
+        # The 27-argument set_all and the struct layouts below were verified on this wheel only.
+        raise HpipmUnavailable(
+            f"casadi {version} is installed; this binding was verified on casadi=={REQUIRED_CASADI_VERSION}"
+        )
+    hp_path, bf_path = _library_files(os.path.dirname(casadi.__file__))
+    try:
+        if os.path.exists(bf_path):
+            # libhpipm resolves BLASFEO symbols globally; load the wheel's own copy first.
+            ctypes.CDLL(bf_path, mode=ctypes.RTLD_GLOBAL)
+        cdll = ctypes.CDLL(hp_path)
+    except OSError as exc:
+        raise HpipmUnavailable(f"cannot load {hp_path}: {exc}") from exc
+    return _Lib(cdll, hp_path)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Dimensions
+# ---------------------------------------------------------------------------------------------------------
+
+IntSpec = int | Sequence[int]
+
+
+def _per_stage(name: str, value: IntSpec, n_stages: int) -> tuple[int, ...]:
+    if isinstance(value, (int, np.integer)):
+        return (int(value),) * n_stages
+    out = tuple(int(v) for v in value)
+    if len(out) != n_stages:
+        raise ValueError(f"{name}: expected {n_stages} per-stage values, got {len(out)}")
+    return out
+
+
+@dataclass(frozen=True)
+class OcpQpDims:
+    """Per-stage sizes of an OCP QP (all tuples have N+1 entries; ``nu[N]`` is 0).
+
+    An int is broadcast to every stage, except that stage N gets no inputs, so ``nbu`` and ``nsbu``
+    broadcast to 0 there. ``nsbx``/``nsbu``/``nsg`` count the softened x boxes, u boxes and general
+    constraints of a stage; ``ns`` is their sum (HPIPM's slack count).
+    """
+
+    N: int
+    nx: tuple[int, ...]
+    nu: tuple[int, ...]
+    nbx: tuple[int, ...]
+    nbu: tuple[int, ...]
+    ng: tuple[int, ...]
+    nsbx: tuple[int, ...]
+    nsbu: tuple[int, ...]
+    nsg: tuple[int, ...]
+
+    @classmethod
+    def create(
+        cls,
+        N: int,
+        nx: IntSpec,
+        nu: IntSpec,
+        *,
+        nbx: IntSpec = 0,
+        nbu: IntSpec = 0,
+        ng: IntSpec = 0,
+        nsbx: IntSpec = 0,
+        nsbu: IntSpec = 0,
+        nsg: IntSpec = 0,
+    ) -> OcpQpDims:
+        """Build dims from ints (broadcast) or per-stage sequences (``nu`` may have N or N+1 entries)."""
+        if N < 1:
+            raise ValueError(f"N must be ≥ 1, got {N}")
+        n1 = N + 1
+
+        def with_terminal_zero(name: str, value: IntSpec) -> tuple[int, ...]:
+            if isinstance(value, (int, np.integer)):
+                return (int(value),) * N + (0,)
+            seq = tuple(int(v) for v in value)
+            if len(seq) == N:
+                return seq + (0,)
+            return _per_stage(name, seq, n1)
+
+        return cls(
+            N=N,
+            nx=_per_stage("nx", nx, n1),
+            nu=with_terminal_zero("nu", nu),
+            nbx=_per_stage("nbx", nbx, n1),
+            nbu=with_terminal_zero("nbu", nbu),
+            ng=_per_stage("ng", ng, n1),
+            nsbx=_per_stage("nsbx", nsbx, n1),
+            nsbu=with_terminal_zero("nsbu", nsbu),
+            nsg=_per_stage("nsg", nsg, n1),
+        )
+
+    def __post_init__(self) -> None:
+        n1 = self.N + 1
+        for name in ("nx", "nu", "nbx", "nbu", "ng", "nsbx", "nsbu", "nsg"):
+            value = tuple(int(v) for v in getattr(self, name))
+            object.__setattr__(self, name, value)
+            if len(value) != n1:
+                raise ValueError(f"{name}: expected N+1 = {n1} entries, got {len(value)}")
+            if min(value) < 0:
+                raise ValueError(f"{name}: negative size")
+        for k in range(n1):
+            checks = (
+                (self.nbx[k] <= self.nx[k], "nbx > nx"),
+                (self.nbu[k] <= self.nu[k], "nbu > nu"),
+                (self.nsbx[k] <= self.nbx[k], "nsbx > nbx"),
+                (self.nsbu[k] <= self.nbu[k], "nsbu > nbu"),
+                (self.nsg[k] <= self.ng[k], "nsg > ng"),
+            )
+            for ok, what in checks:
+                if not ok:
+                    raise ValueError(f"stage {k}: {what}")
+
+    @functools.cached_property
+    def nb(self) -> tuple[int, ...]:
+        return tuple(a + b for a, b in zip(self.nbx, self.nbu, strict=True))
+
+    @functools.cached_property
+    def ns(self) -> tuple[int, ...]:
+        return tuple(a + b + c for a, b, c in zip(self.nsbx, self.nsbu, self.nsg, strict=True))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Stage data buffers
+# ---------------------------------------------------------------------------------------------------------
+
+# name -> (stages: "dyn" 0..N-1 or "all" 0..N, shape(dims, k), is_int)
+_FIELDS: dict[str, tuple[str, object, bool]] = {
+    "A": ("dyn", lambda d, k: (d.nx[k + 1], d.nx[k]), False),
+    "B": ("dyn", lambda d, k: (d.nx[k + 1], d.nu[k]), False),
+    "b": ("dyn", lambda d, k: (d.nx[k + 1],), False),
+    "Q": ("all", lambda d, k: (d.nx[k], d.nx[k]), False),
+    "S": ("all", lambda d, k: (d.nu[k], d.nx[k]), False),
+    "R": ("all", lambda d, k: (d.nu[k], d.nu[k]), False),
+    "q": ("all", lambda d, k: (d.nx[k],), False),
+    "r": ("all", lambda d, k: (d.nu[k],), False),
+    "idxbx": ("all", lambda d, k: (d.nbx[k],), True),
+    "lbx": ("all", lambda d, k: (d.nbx[k],), False),
+    "ubx": ("all", lambda d, k: (d.nbx[k],), False),
+    "idxbu": ("all", lambda d, k: (d.nbu[k],), True),
+    "lbu": ("all", lambda d, k: (d.nbu[k],), False),
+    "ubu": ("all", lambda d, k: (d.nbu[k],), False),
+    "C": ("all", lambda d, k: (d.ng[k], d.nx[k]), False),
+    "D": ("all", lambda d, k: (d.ng[k], d.nu[k]), False),
+    "lg": ("all", lambda d, k: (d.ng[k],), False),
+    "ug": ("all", lambda d, k: (d.ng[k],), False),
+    "Zl": ("all", lambda d, k: (d.ns[k],), False),
+    "Zu": ("all", lambda d, k: (d.ns[k],), False),
+    "zl": ("all", lambda d, k: (d.ns[k],), False),
+    "zu": ("all", lambda d, k: (d.ns[k],), False),
+    "idxs": ("all", lambda d, k: (d.ns[k],), True),
+    # internal: derived from idxs, and HPIPM's lower bounds of the slacks (kept at 0)
+    "idxs_rev": ("all", lambda d, k: (d.nb[k] + d.ng[k],), True),
+    "ls": ("all", lambda d, k: (d.ns[k],), False),
+    "us": ("all", lambda d, k: (d.ns[k],), False),
+}
+_USER_FIELDS = tuple(f for f in _FIELDS if f not in ("idxs_rev", "ls", "us"))
+_BOUNDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug")
+_INDEX_FIELDS = ("idxbx", "idxbu", "idxs")
+
+
+def _ragged(value: object) -> bool:
+    """A list/tuple of per-stage arrays of different shapes (NumPy cannot stack it)."""
+    if not isinstance(value, (list, tuple)) or not value:
+        return False
+    shapes = {np.shape(v) for v in value}
+    return len(shapes) > 1
+
+
+# set_all_rowmaj's argument order (27th: the qp)
+_BULK_ORDER = (
+    "A", "B", "b", "Q", "S", "R", "q", "r", "idxbx", "lbx", "ubx", "idxbu", "lbu", "ubu",
+    "C", "D", "lg", "ug", "Zl", "Zu", "zl", "zu", "idxs", "idxs_rev", "ls", "us",
+)  # fmt: skip
+# per-field setter of each field pushed by the "fields" refresh (idxs goes through idxs_rev)
+_FIELD_SETTER = {f: f"d_ocp_qp_set_{f}" for f in _BULK_ORDER if f not in ("idxs", "ls", "us")}
+_FIELD_SETTER.update(ls="d_ocp_qp_set_lls", us="d_ocp_qp_set_lus")
+_COLMAJOR_MATRICES = ("A", "B", "S", "C", "D")  # the per-field setters read these column-major
+
+
+class _StageBuffer:
+    """One field's data for all stages: a flat array carved into exactly sized C-ordered stage blocks."""
+
+    def __init__(self, dims: OcpQpDims, name: str) -> None:
+        kind, shape_fn, is_int = _FIELDS[name]
+        self.name = name
+        self.stages = range(dims.N) if kind == "dyn" else range(dims.N + 1)
+        self.shapes = [tuple(shape_fn(dims, k)) for k in self.stages]  # type: ignore[operator]
+        sizes = [int(np.prod(s)) for s in self.shapes]
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+        self.dtype = np.int32 if is_int else np.float64
+        self.flat = np.zeros(max(int(self.offsets[-1]), 1), dtype=self.dtype)
+        self.blocks = [
+            self.flat[self.offsets[i] : self.offsets[i + 1]].reshape(s) for i, s in enumerate(self.shapes)
+        ]
+        # Zero-sized blocks still get a valid address; HPIPM never reads them.
+        base = self.flat.ctypes.data
+        itemsize = self.flat.itemsize
+        self.addresses = [base + int(self.offsets[i]) * itemsize for i in range(len(self.shapes))]
+
+        # run_start[i]: the first stage index of the run of equal shapes that ends at i
+        self.run_start = [0] * len(self.shapes)
+        for i in range(1, len(self.shapes)):
+            same = self.shapes[i] == self.shapes[i - 1]
+            self.run_start[i] = self.run_start[i - 1] if same else i
+        nonempty = [k for i, k in enumerate(self.stages) if sizes[i]]
+        self.nonempty: Sequence[int] = (
+            range(nonempty[0], nonempty[-1] + 1)
+            if nonempty and nonempty == list(range(nonempty[0], nonempty[-1] + 1))
+            else nonempty
+        )
+
+    def uniform_run(self, stages: Sequence[int]) -> np.ndarray | None:
+        """A (len, *shape) view over consecutive stages of equal shape, else None."""
+        if not isinstance(stages, range) or len(stages) == 0 or stages.step != 1:
+            return None
+        i0, i1 = stages.start - self.stages.start, stages.stop - 1 - self.stages.start
+        if self.run_start[i1] > i0:
+            return None
+        return self.flat[self.offsets[i0] : self.offsets[i1 + 1]].reshape((i1 - i0 + 1, *self.shapes[i0]))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Solver
+# ---------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SolveStats:
+    """One solve. ``status`` is HPIPM's: 0 success, 1 max iter, 2 min step, 3 NaN.
+
+    Status 1 also comes back when HPIPM converged at exactly the last iteration (its loop tests the
+    iteration count first); the residuals then tell. Any non-zero status makes the next solve cold.
+    """
+
+    status: int
+    status_name: str
+    iterations: int
+    res_stat: float  # NaN when HPIPM did not compute residuals (speed_abs without compute_residuals)
+    res_eq: float
+    res_ineq: float
+    res_comp: float
+    time_s: float  # the IPM call
+    refresh_s: float  # copying the data into HPIPM
+    warm_started: bool
+
+    @property
+    def ok(self) -> bool:
+        return self.status == 0
+
+
+class _Memory:
+    """A zeroed, 64-byte aligned block owned by Python."""
+
+    def __init__(self, nbytes: int) -> None:
+        self.nbytes = max(int(nbytes), 8)
+        self._raw = ctypes.create_string_buffer(self.nbytes + 64)
+        self.address = (ctypes.addressof(self._raw) + 63) // 64 * 64
+
+
+def _ptr_array(addresses: Sequence[int]) -> ctypes.Array:
+    return (ctypes.c_void_p * len(addresses))(*addresses)
+
+
+class OcpQpSolver:
+    """HPIPM's OCP-QP IPM for fixed dimensions, allocated once and refreshed per solve.
+
+    Parameters
+    ----------
+    mode:
+        HPIPM's preset. ``speed_abs`` stops on complementarity only (tol_stat/eq/ineq are ignored by HPIPM).
+    iter_max, tol_stat, tol_eq, tol_ineq, tol_comp, mu0, reg_prim:
+        Override the preset (``None`` keeps it). These size the workspace, so they are fixed here.
+    warm_start:
+        ``True``/``"full"``: after a successful solve the next one starts from the stored iterate
+        (HPIPM ``warm_start=2``: x, u, slacks, π, λ, t, with λ and t lifted to ≥ 0.1 by HPIPM); call
+        :meth:`shift_warm_start` between MPC steps. ``"primal"``: x, u and slacks only (HPIPM
+        ``warm_start=1``: t from the primal, λ = μ0/t, π = 0). ``False``: always cold. Any non-success
+        status makes the next solve cold. Which one is fastest depends on the problem: benchmark it.
+    ric_alg:
+        ``"square_root"`` (HPIPM's default, needs the Hessian positive definite) or ``"classic"``.
+    compute_residuals:
+        Ask HPIPM for the exit residuals and equality multipliers π also in ``speed_abs``.
+    refresh:
+        ``"bulk"``: one ``set_all_rowmaj`` call per solve; ``"fields"``: HPIPM's per-field setters for the
+        fields changed since the last solve.
+    self_check:
+        Read back what the constructor pushed through HPIPM's getters (a few ms, once).
+    """
+
+    def __init__(
+        self,
+        dims: OcpQpDims,
+        *,
+        mode: Mode = "speed",
+        iter_max: int | None = None,
+        tol_stat: float | None = None,
+        tol_eq: float | None = None,
+        tol_ineq: float | None = None,
+        tol_comp: float | None = None,
+        mu0: float | None = None,
+        reg_prim: float | None = None,
+        warm_start: WarmStart = True,
+        ric_alg: Literal["square_root", "classic"] = "square_root",
+        compute_residuals: bool = True,
+        refresh: Refresh = "bulk",
+        self_check: bool = True,
+    ) -> None:
+        if mode not in _MODES:
+            raise ValueError(f"mode must be one of {sorted(_MODES)}, got {mode!r}")
+        if refresh not in ("bulk", "fields"):
+            raise ValueError(f"refresh must be 'bulk' or 'fields', got {refresh!r}")
+        if warm_start not in (True, False, "full", "primal"):
+            raise ValueError(f"warm_start must be True, False, 'full' or 'primal', got {warm_start!r}")
+        if ric_alg not in ("square_root", "classic"):
+            raise ValueError(f"ric_alg must be 'square_root' or 'classic', got {ric_alg!r}")
+        if iter_max is not None and iter_max < 1:
+            raise ValueError(f"iter_max must be ≥ 1, got {iter_max}")
+        self._lib = lib = load_library()
+        self.dims = dims
+        self.mode = mode
+        self.refresh = refresh
+        self._warm_level = {True: 2, "full": 2, "primal": 1, False: 0}[warm_start]
+        self._compute_residuals = compute_residuals or mode != "speed_abs"
+        N = dims.N
+        n1 = N + 1
+
+        # --- dims
+        self._dim_str = _Memory(lib.d_ocp_qp_dim_strsize())
+        self._dim_mem = _Memory(lib.d_ocp_qp_dim_memsize(N))
+        self._dim = self._dim_str.address
+        lib.d_ocp_qp_dim_create(N, self._dim, self._dim_mem.address)
+        per_stage = {
+            "nx": dims.nx, "nu": dims.nu, "nbx": dims.nbx, "nbu": dims.nbu, "ng": dims.ng, "ns": dims.ns,
+        }  # fmt: skip
+        for name, values in per_stage.items():
+            setter = getattr(lib, f"d_ocp_qp_dim_set_{name}")
+            for k in range(n1):
+                setter(k, values[k], self._dim)
+
+        # --- qp, solution, IPM argument and workspace
+        self._qp_str = _Memory(lib.d_ocp_qp_strsize())
+        self._qp_mem = _Memory(lib.d_ocp_qp_memsize(self._dim))
+        self._qp = self._qp_str.address
+        lib.d_ocp_qp_create(self._dim, self._qp, self._qp_mem.address)
+
+        sol_strsize = lib.d_ocp_qp_sol_strsize()
+        if sol_strsize != _SOL_STRSIZE:
+            raise HpipmUnavailable(f"d_ocp_qp_sol is {sol_strsize} bytes, expected {_SOL_STRSIZE}")
+        self._sol_str = _Memory(sol_strsize)
+        self._sol_mem = _Memory(lib.d_ocp_qp_sol_memsize(self._dim))
+        self._sol = self._sol_str.address
+        lib.d_ocp_qp_sol_create(self._dim, self._sol, self._sol_mem.address)
+
+        self._arg_str = _Memory(lib.d_ocp_qp_ipm_arg_strsize())
+        self._arg_mem = _Memory(lib.d_ocp_qp_ipm_arg_memsize(self._dim))
+        self._arg = self._arg_str.address
+        lib.d_ocp_qp_ipm_arg_create(self._dim, self._arg, self._arg_mem.address)
+        lib.d_ocp_qp_ipm_arg_set_default(_MODES[mode], self._arg)
+        # Options that size the workspace (iter_max via stat_max, ric_alg; lq_fact comes with the mode)
+        # must be final before ws_memsize; none of them is changed afterwards.
+        int_opts = {"iter_max": iter_max, "ric_alg": {"square_root": 1, "classic": 0}[ric_alg]}
+        if self._compute_residuals:
+            int_opts["comp_res_exit"] = 1  # HPIPM then also sets comp_dual_sol_eq
+        # speed_abs leaves π uncomputed (stale) unless asked; π is part of this API, so always ask.
+        int_opts["comp_dual_sol_eq"] = 1
+        int_opts["warm_start"] = 0
+        for name, value in int_opts.items():
+            if value is not None:
+                getattr(lib, f"d_ocp_qp_ipm_arg_set_{name}")(ctypes.addressof(ctypes.c_int(value)), self._arg)
+        dbl_opts = {
+            "tol_stat": tol_stat, "tol_eq": tol_eq, "tol_ineq": tol_ineq, "tol_comp": tol_comp,
+            "mu0": mu0, "reg_prim": reg_prim,
+        }  # fmt: skip
+        for name, value in dbl_opts.items():
+            if value is not None:
+                getattr(lib, f"d_ocp_qp_ipm_arg_set_{name}")(
+                    ctypes.addressof(ctypes.c_double(float(value))), self._arg
+                )
+        self._arg_warm = 0
+        self._warm_int = ctypes.c_int(0)
+
+        self._ws_str = _Memory(lib.d_ocp_qp_ipm_ws_strsize())
+        self._ws_mem = _Memory(lib.d_ocp_qp_ipm_ws_memsize(self._dim, self._arg))
+        self._ws = self._ws_str.address
+        lib.d_ocp_qp_ipm_ws_create(self._dim, self._arg, self._ws, self._ws_mem.address)
+
+        # scratch for scalar getters
+        self._c_int = ctypes.c_int(0)
+        self._c_dbl = ctypes.c_double(0.0)
+
+        # --- data buffers and their pointer arrays
+        self._buf = {name: _StageBuffer(dims, name) for name in _FIELDS}
+        self._mask = {name: np.ones_like(self._buf[name].flat) for name in _BOUNDS}
+        self._mask_addr = {
+            name: [self._mask[name].ctypes.data + int(o) * 8 for o in self._buf[name].offsets[:-1]]
+            for name in _BOUNDS
+        }
+        self._bulk_args = []
+        for name in _BULK_ORDER:
+            addrs = list(self._buf[name].addresses)
+            addrs += [addrs[-1] if addrs else self._buf[name].flat.ctypes.data] * (n1 - len(addrs))
+            self._bulk_args.append(_ptr_array(addrs))
+        self._bulk_addrs = [ctypes.addressof(a) for a in self._bulk_args]
+        # column-major copies for the per-field setters
+        self._colmajor = {
+            name: [np.zeros(s[::-1]) for s in self._buf[name].shapes] for name in _COLMAJOR_MATRICES
+        }
+        self._dirty: set[str] = set()
+        self._mask_dirty: set[str] = set()
+        self._maps_valid = False
+        self._guess_valid = False
+        self.stats: SolveStats | None = None
+
+        self._set_defaults()
+        self._map_solution()
+        if self_check:
+            self._self_check()
+
+    # ----------------------------------------------------------------------------------------- data setters
+
+    def _set_defaults(self) -> None:
+        d = self.dims
+        for k in range(d.N + 1):
+            self._buf["idxbx"].blocks[k][:] = np.arange(d.nbx[k])
+            self._buf["idxbu"].blocks[k][:] = np.arange(d.nbu[k])
+            # default soft set: the first nsbu u boxes, nsbx x boxes, nsg general constraints
+            self._buf["idxs"].blocks[k][:] = np.concatenate(
+                [np.arange(d.nsbu[k]), d.nbu[k] + np.arange(d.nsbx[k]), d.nb[k] + np.arange(d.nsg[k])]
+            )
+        for name in _BOUNDS:
+            sign = -1.0 if name.startswith("l") else 1.0
+            self._set_bound(name, self._buf[name].flat, sign * np.inf, 0)
+        self._update_idxs_rev(range(d.N + 1))
+        self._dirty.update(_FIELDS)
+
+    def _set_bound(self, name: str, target: np.ndarray, value: np.ndarray, offset: int) -> None:
+        """Bounds keep ±inf out of HPIPM: the value becomes 0 and the constraint's mask 0.
+
+        ``target`` is the view of the flat buffer that starts at element ``offset``.
+        """
+        np.copyto(target, value)
+        mask = self._mask[name][offset : offset + target.size]
+        finite = np.isfinite(target.reshape(-1))
+        if finite.all():
+            if mask.min(initial=1.0) < 1.0:
+                mask[:] = 1.0
+                self._mask_dirty.add(name)
+            return
+        flat = target.reshape(-1)
+        if np.isnan(flat).any():
+            raise ValueError(f"field {name}: NaN bound")
+        flat[~finite] = 0.0
+        if (mask != finite).any():
+            mask[:] = finite
+            self._mask_dirty.add(name)
+
+    def _stages_of(self, name: str, stage: int | Iterable[int] | None) -> Sequence[int]:
+        """The selected stages; a range when they are consecutive (the fast path of :meth:`set`)."""
+        buf = self._buf[name]
+        if stage is None:
+            return buf.nonempty
+        if isinstance(stage, (int, np.integer)):
+            stages: Sequence[int] = [int(stage)]
+        elif isinstance(stage, range) and stage.step == 1:
+            stages = stage
+        else:
+            stages = [int(s) for s in stage]
+            if len(stages) > 1 and stages == list(range(stages[0], stages[-1] + 1)):
+                stages = range(stages[0], stages[-1] + 1)
+        if len(stages) == 0:
+            raise ValueError(f"field {name}: no stage selected")
+        for k in (stages[0], stages[-1]) if isinstance(stages, range) else stages:
+            if k not in buf.stages:
+                raise ValueError(
+                    f"stage {k}, field {name}: stage out of range {buf.stages.start}..{buf.stages.stop - 1}"
+                )
+        return stages
+
+    def set(self, field: str, stage: int | Iterable[int] | None, value: npt.ArrayLike) -> None:
+        """Set one field for one stage, several stages, or (``stage=None``) every stage where it is not empty.
+
+        For several stages ``value`` is one stage's array (used for all of them), a stack with one leading
+        entry per stage, or a sequence of per-stage arrays. Shapes are checked exactly.
+        """
+        if field not in _USER_FIELDS:
+            raise ValueError(f"unknown field {field!r}; fields: {', '.join(_USER_FIELDS)}")
+        buf = self._buf[field]
+        if stage is None and not buf.nonempty:
+            return  # the field is empty at every stage
+        stages = self._stages_of(field, stage)
+        dtype = np.float64
+        if field in _INDEX_FIELDS:
+            as_float = np.asarray(value, dtype=np.float64) if not _ragged(value) else None
+            if as_float is not None and not np.array_equal(as_float, np.round(as_float)):
+                raise ValueError(f"field {field}: indices must be integers")
+            dtype = np.int32
+        run = buf.uniform_run(stages)
+        arr = None if _ragged(value) else np.asarray(value, dtype=dtype)
+        if run is not None and arr is not None and arr.shape in (run.shape, run.shape[1:]):
+            # a run of equal-shaped stages: one check and one copy
+            self._check_values(field, stages, arr if arr.shape == run.shape else arr[None])
+            self._store(field, run, arr, int(buf.offsets[stages[0] - buf.stages.start]))
+        else:
+            for k, v in zip(stages, self._per_stage_values(field, stages, value, arr, dtype), strict=True):
+                self._check_values(field, [k], v[None])
+                i = k - buf.stages.start
+                self._store(field, buf.blocks[i], v, int(buf.offsets[i]))
+        self._dirty.add(field)
+        if field == "idxs":
+            self._dirty.add("idxs_rev")
+            self._update_idxs_rev(stages)
+
+    def _per_stage_values(
+        self, field: str, stages: Sequence[int], value: npt.ArrayLike, arr: np.ndarray | None, dtype: type
+    ) -> list[np.ndarray]:
+        buf = self._buf[field]
+        shapes = [buf.shapes[k - buf.stages.start] for k in stages]
+        if arr is not None and arr.ndim == len(shapes[0]):
+            items = [arr] * len(stages)  # one value for every stage: each stage's shape must fit
+        else:
+            items = list(value) if isinstance(value, (list, tuple)) or arr is None else list(arr)  # type: ignore
+            if len(items) != len(stages):
+                raise ValueError(
+                    f"stages {stages[0]}..{stages[-1]}, field {field}: expected {len(stages)} per-stage "
+                    f"values or one of shape {shapes[0]}, got {len(items)}"
+                )
+        out = []
+        for k, s, item in zip(stages, shapes, items, strict=True):
+            v = np.asarray(item, dtype=dtype)
+            if v.shape != s:
+                raise ValueError(f"stage {k}, field {field}: expected shape {s}, got {v.shape}")
+            out.append(v)
+        return out
+
+    def copy_qp_from(self, other: OcpQpSolver) -> None:
+        """Take over another solver's QP data (same dims), e.g. to re-solve it with other options."""
+        if other.dims != self.dims:
+            raise ValueError("copy_qp_from needs a solver with the same dims")
+        for name, buf in other._buf.items():
+            np.copyto(self._buf[name].flat, buf.flat)
+        for name, mask in other._mask.items():
+            np.copyto(self._mask[name], mask)
+        self._dirty.update(_FIELDS)
+        self._mask_dirty.update(_BOUNDS)
+        self._maps_valid = False
+
+    def set_stage(self, stage: int, **fields: npt.ArrayLike) -> None:
+        """``set_stage(k, A=..., B=..., q=...)``: several fields of one stage."""
+        for name, value in fields.items():
+            self.set(name, stage, value)
+
+    def _store(self, field: str, target: np.ndarray, value: np.ndarray, offset: int) -> None:
+        if field in _BOUNDS:
+            self._set_bound(field, target, value, offset)
+        else:
+            np.copyto(target, value)
+
+    def _check_values(self, field: str, stages: Sequence[int], values: np.ndarray) -> None:
+        """Reject what would make HPIPM index out of bounds or read garbage; values has a stage axis."""
+        d = self.dims
+        if field in _BOUNDS:
+            return  # ±inf allowed, NaN checked in _set_bound
+        if not np.all(np.isfinite(values)):
+            bad = stages[int(np.argmax(~np.isfinite(values).reshape(values.shape[0], -1).any(axis=1)))]
+            raise ValueError(f"stage {bad}, field {field}: non-finite value")
+        if field in ("Zl", "Zu") and values.size and values.min() < 0:
+            raise ValueError(f"stages {stages[0]}..{stages[-1]}, field {field}: negative slack weight")
+        if field in ("Q", "R") and values.size:
+            asym = np.abs(values - np.swapaxes(values, -1, -2)).max()
+            scale = max(1.0, float(np.abs(values).max()))
+            if asym > 1e-9 * scale:
+                first, last = stages[0], stages[-1]
+                raise ValueError(
+                    f"stages {first}..{last}, field {field}: not symmetric (HPIPM reads one triangle)"
+                )
+        if field in _INDEX_FIELDS:
+            for i, k in enumerate(stages):
+                idx = values[i] if values.shape[0] == len(stages) else values[0]
+                limit = {"idxbx": d.nx[k], "idxbu": d.nu[k], "idxs": d.nb[k] + d.ng[k]}[field]
+                if idx.size and (idx.min() < 0 or idx.max() >= limit):
+                    raise ValueError(f"stage {k}, field {field}: index outside 0..{limit - 1}")
+                if len(set(idx.tolist())) != idx.size:
+                    raise ValueError(f"stage {k}, field {field}: repeated index")
+                if field == "idxs":
+                    counts = (
+                        int(np.sum(idx < d.nbu[k])),
+                        int(np.sum((idx >= d.nbu[k]) & (idx < d.nb[k]))),
+                        int(np.sum(idx >= d.nb[k])),
+                    )
+                    if counts != (d.nsbu[k], d.nsbx[k], d.nsg[k]):
+                        raise ValueError(
+                            f"stage {k}, field idxs: softens (u boxes, x boxes, general) = {counts}, "
+                            f"dims say {(d.nsbu[k], d.nsbx[k], d.nsg[k])}"
+                        )
+
+    def _update_idxs_rev(self, stages: Iterable[int]) -> None:
+        for k in stages:
+            rev = self._buf["idxs_rev"].blocks[k]
+            rev[:] = -1
+            rev[self._buf["idxs"].blocks[k]] = np.arange(self.dims.ns[k], dtype=np.int32)
+
+    # --------------------------------------------------------------------------------------- pushing data
+
+    def _push(self) -> None:
+        lib = self._lib
+        if not self._dirty.isdisjoint(_INDEX_FIELDS):
+            self._maps_valid = False  # the shift must follow the structure of the QP being solved
+        if self.refresh == "bulk":
+            lib.d_ocp_qp_set_all_rowmaj(*self._bulk_addrs, self._qp)
+        else:
+            for name in _BULK_ORDER:
+                if name == "idxs" or name not in self._dirty:
+                    continue
+                setter = getattr(lib, _FIELD_SETTER[name])
+                buf = self._buf[name]
+                for i, k in enumerate(buf.stages):
+                    if buf.blocks[i].size == 0:
+                        continue
+                    if name in _COLMAJOR_MATRICES:
+                        cm = self._colmajor[name][i]
+                        np.copyto(cm, buf.blocks[i].T)
+                        setter(k, cm.ctypes.data, self._qp)
+                    else:
+                        setter(k, buf.addresses[i], self._qp)
+        # set_all does not touch HPIPM's constraint masks (checked in _self_check)
+        for name in self._mask_dirty:
+            setter = getattr(lib, f"d_ocp_qp_set_{name}_mask")
+            buf = self._buf[name]
+            for i, k in enumerate(buf.stages):
+                if buf.shapes[i][0]:
+                    setter(k, self._mask_addr[name][i], self._qp)
+        self._dirty.clear()
+        self._mask_dirty.clear()
+
+    # ------------------------------------------------------------------------------------------- solving
+
+    def cold_start(self) -> None:
+        """Make the next solve start from HPIPM's cold initialisation."""
+        self._guess_valid = False
+
+    def solve(self, *, raise_on_failure: bool = False) -> int:
+        """Solve the QP; return HPIPM's status (0 success, 1 max iter, 2 min step, 3 NaN)."""
+        lib = self._lib
+        t0 = time.perf_counter()
+        if self._dirty or self._mask_dirty:
+            self._push()
+        t1 = time.perf_counter()
+        warm = self._warm_level if self._guess_valid else 0
+        if warm != self._arg_warm:
+            self._warm_int.value = warm
+            lib.d_ocp_qp_ipm_arg_set_warm_start(ctypes.addressof(self._warm_int), self._arg)
+            self._arg_warm = warm
+        lib.d_ocp_qp_ipm_solve(self._qp, self._sol, self._arg, self._ws)
+        t2 = time.perf_counter()
+        if not self._maps_valid and self._warm_level:
+            self._build_shift_maps()  # once, and again only when an index field changed
+        status = self._get_int("d_ocp_qp_ipm_get_status")
+        iters = self._get_int("d_ocp_qp_ipm_get_iter")
+        if self._compute_residuals:
+            res = [self._get_dbl(f"d_ocp_qp_ipm_get_max_res_{n}") for n in ("stat", "eq", "ineq", "comp")]
+        else:
+            res = [float("nan")] * 4
+        # A failed iterate may hold NaNs, and a warm start would carry them over.
+        self._guess_valid = status == 0 and self._warm_level > 0
+        self.stats = SolveStats(
+            status=status,
+            status_name=STATUS_NAMES.get(status, f"unknown({status})"),
+            iterations=iters,
+            res_stat=res[0],
+            res_eq=res[1],
+            res_ineq=res[2],
+            res_comp=res[3],
+            time_s=t2 - t1,
+            refresh_s=t1 - t0,
+            warm_started=warm > 0,
+        )
+        if status != 0 and raise_on_failure:
+            raise HpipmSolveError(self.stats)
+        return status
+
+    def _get_int(self, fn: str) -> int:
+        getattr(self._lib, fn)(self._ws, ctypes.addressof(self._c_int))
+        return int(self._c_int.value)
+
+    def _get_dbl(self, fn: str) -> float:
+        getattr(self._lib, fn)(self._ws, ctypes.addressof(self._c_dbl))
+        return float(self._c_dbl.value)
+
+    # ---------------------------------------------------------------------------------- solution getters
+
+    def _sol_get(self, fn: str, stage: int, size: int) -> np.ndarray:
+        out = np.zeros(size)
+        if size:
+            getattr(self._lib, fn)(stage, self._sol, out.ctypes.data)
+        return out
+
+    def _check_stage(self, stage: int, last: int) -> None:
+        if not 0 <= stage <= last:
+            raise ValueError(f"stage {stage} out of range 0..{last}")
+
+    def x(self, stage: int) -> np.ndarray:
+        self._check_stage(stage, self.dims.N)
+        return self._sol_get("d_ocp_qp_sol_get_x", stage, self.dims.nx[stage])
+
+    def u(self, stage: int) -> np.ndarray:
+        self._check_stage(stage, self.dims.N)
+        return self._sol_get("d_ocp_qp_sol_get_u", stage, self.dims.nu[stage])
+
+    def pi(self, stage: int) -> np.ndarray:
+        """Multiplier of the dynamics x_{k+1} = A_k x_k + B_k u_k + b_k (k < N)."""
+        self._check_stage(stage, self.dims.N - 1)
+        return self._sol_get("d_ocp_qp_sol_get_pi", stage, self.dims.nx[stage + 1])
+
+    def sl(self, stage: int) -> np.ndarray:
+        self._check_stage(stage, self.dims.N)
+        return self._sol_get("d_ocp_qp_sol_get_sl", stage, self.dims.ns[stage])
+
+    def su(self, stage: int) -> np.ndarray:
+        self._check_stage(stage, self.dims.N)
+        return self._sol_get("d_ocp_qp_sol_get_su", stage, self.dims.ns[stage])
+
+    def lam(self, stage: int) -> dict[str, np.ndarray]:
+        """Inequality multipliers (≥ 0) of the stage: lbu, lbx, lg, ubu, ubx, ug, ls, us."""
+        self._check_stage(stage, self.dims.N)
+        d = self.dims
+        sizes = {
+            "lbu": d.nbu[stage], "lbx": d.nbx[stage], "lg": d.ng[stage], "ubu": d.nbu[stage],
+            "ubx": d.nbx[stage], "ug": d.ng[stage], "ls": d.ns[stage], "us": d.ns[stage],
+        }  # fmt: skip
+        return {n: self._sol_get(f"d_ocp_qp_sol_get_lam_{n}", stage, s) for n, s in sizes.items()}
+
+    def _uniform(self, what: str, sizes: Sequence[int]) -> int:
+        if len(set(sizes)) != 1:
+            raise ValueError(f"{what} varies over the stages; use the per-stage getter")
+        return sizes[0]
+
+    def x_traj(self) -> np.ndarray:
+        """States x_0..x_N, (N+1, nx) (needs equal nx at every stage)."""
+        nx = self._uniform("nx", self.dims.nx)
+        return self._ux[self._x_index].reshape(self.dims.N + 1, nx)
+
+    def u_traj(self) -> np.ndarray:
+        """Inputs u_0..u_{N-1}, (N, nu)."""
+        nu = self._uniform("nu", self.dims.nu[:-1])
+        return self._ux[self._u_index].reshape(self.dims.N, nu)
+
+    def pi_traj(self) -> np.ndarray:
+        """Dynamics multipliers π_0..π_{N-1}, (N, nx)."""
+        nx = self._uniform("nx", self.dims.nx[1:])
+        return self._pi.copy().reshape(self.dims.N, nx)
+
+    def t_raw(self, stage: int) -> np.ndarray:
+        """HPIPM's inequality slacks t of a stage, ordered [lb, lg, ub, ug, ls, us] (no public getter)."""
+        self._check_stage(stage, self.dims.N)
+        return self._t[self._lam_off[stage] : self._lam_off[stage + 1]].copy()
+
+    # -------------------------------------------------------------------------------------- warm start
+
+    @property
+    def has_warm_start(self) -> bool:
+        """Whether the next solve will start from the stored iterate."""
+        return self._guess_valid
+
+    def shift_warm_start(self) -> bool:
+        """Shift the stored iterate one stage ahead (stage k takes stage k+1's values; stage N keeps its own).
+
+        Primal x, u and slacks, dynamics multipliers π, and the inequality multipliers λ and slacks t
+        move with the constraint they belong to (a box by its variable index, a general constraint by
+        its row); entries with no counterpart in the next stage keep their value. Returns whether a
+        warm start is available (False after a failed solve, which makes the next solve cold anyway).
+        """
+        if not self._guess_valid:
+            return False
+        ux_dst, ux_src, pi_dst, pi_src, c_dst, c_src = self._shift_maps
+        # fancy indexing on the right makes a copy first, so overlapping stages are safe
+        self._ux[ux_dst] = self._ux[ux_src]
+        self._pi[pi_dst] = self._pi[pi_src]
+        self._lam[c_dst] = self._lam[c_src]
+        self._t[c_dst] = self._t[c_src]
+        self._collapse_equality_pairs()
+        return True
+
+    def _collapse_equality_pairs(self) -> None:
+        """For l = u (e.g. x0), keep only λ_u − λ_l: an IPM drives both to ~μ/t, and HPIPM reuses them.
+
+        Left as they are, the two huge multipliers of such a pair make the warm start worse than a cold one.
+        """
+        lo_pos, up_pos = self._pair_index
+        lo_val = np.concatenate([self._buf[n].flat[: self._buf[n].offsets[-1]] for n in ("lbu", "lbx", "lg")])
+        up_val = np.concatenate([self._buf[n].flat[: self._buf[n].offsets[-1]] for n in ("ubu", "ubx", "ug")])
+        lo_mask = np.concatenate([self._mask[n][: self._buf[n].offsets[-1]] for n in ("lbu", "lbx", "lg")])
+        up_mask = np.concatenate([self._mask[n][: self._buf[n].offsets[-1]] for n in ("ubu", "ubx", "ug")])
+        eq = (lo_val == up_val) & (lo_mask * up_mask > 0)
+        if not eq.any():
+            return
+        lo, up = lo_pos[eq], up_pos[eq]
+        delta = self._lam[up] - self._lam[lo]
+        self._lam[up] = np.maximum(delta, 0.0)
+        self._lam[lo] = np.maximum(-delta, 0.0)
+        self._t[lo] = 0.0  # HPIPM lifts these to its 0.1 floor
+        self._t[up] = 0.0
+
+    def _constraint_keys(self, k: int) -> list[tuple[str, int, int]]:
+        """Identity of stage k's constraints, in HPIPM's order, as (kind, index, occurrence)."""
+        keys: list[tuple[str, int, int]] = []
+        seen: dict[tuple[str, int], int] = {}
+
+        def add(kind: str, index: int) -> None:
+            n = seen.get((kind, index), 0)
+            seen[(kind, index)] = n + 1
+            keys.append((kind, index, n))
+
+        for i in self._buf["idxbu"].blocks[k]:
+            add("u", int(i))
+        for i in self._buf["idxbx"].blocks[k]:
+            add("x", int(i))
+        for i in range(self.dims.ng[k]):
+            add("g", i)
+        return keys
+
+    def _build_shift_maps(self) -> None:
+        d = self.dims
+        ux_dst: list[int] = []
+        ux_src: list[int] = []
+        pi_dst: list[int] = []
+        pi_src: list[int] = []
+        c_dst: list[int] = []
+        c_src: list[int] = []
+        keys = [self._constraint_keys(k) for k in range(d.N + 1)]
+        for k in range(d.N):
+            s = k + 1
+            for i in range(min(d.nu[k], d.nu[s])):
+                ux_dst.append(self._ux_off[k] + i)
+                ux_src.append(self._ux_off[s] + i)
+            for i in range(min(d.nx[k], d.nx[s])):
+                ux_dst.append(self._ux_off[k] + d.nu[k] + i)
+                ux_src.append(self._ux_off[s] + d.nu[s] + i)
+            if k + 1 < d.N:
+                for i in range(min(d.nx[k + 1], d.nx[s + 1])):
+                    pi_dst.append(self._pi_off[k] + i)
+                    pi_src.append(self._pi_off[s] + i)
+            where_s = {key: c for c, key in enumerate(keys[s])}
+            slack_of = [{int(c): j for j, c in enumerate(self._buf["idxs"].blocks[st])} for st in (k, s)]
+            nbg = (d.nb[k] + d.ng[k], d.nb[s] + d.ng[s])
+            for c, key in enumerate(keys[k]):
+                cs = where_s.get(key)
+                if cs is None:
+                    continue
+                # lower part at c, upper part at nb+ng+c
+                c_dst += [self._lam_off[k] + c, self._lam_off[k] + nbg[0] + c]
+                c_src += [self._lam_off[s] + cs, self._lam_off[s] + nbg[1] + cs]
+                j, js = slack_of[0].get(c), slack_of[1].get(cs)
+                if j is not None and js is not None:
+                    for side in (0, 1):  # sl / su, λ_ls / λ_us, t_ls / t_us
+                        ux_dst.append(self._ux_off[k] + d.nu[k] + d.nx[k] + side * d.ns[k] + j)
+                        ux_src.append(self._ux_off[s] + d.nu[s] + d.nx[s] + side * d.ns[s] + js)
+                        c_dst.append(self._lam_off[k] + 2 * nbg[0] + side * d.ns[k] + j)
+                        c_src.append(self._lam_off[s] + 2 * nbg[1] + side * d.ns[s] + js)
+        self._shift_maps = tuple(
+            np.asarray(a, dtype=np.intp) for a in (ux_dst, ux_src, pi_dst, pi_src, c_dst, c_src)
+        )
+        self._maps_valid = True
+
+    # ---------------------------------------------------------------------------- raw solution access
+
+    def _map_solution(self) -> None:
+        """Views on the solution's ux, pi, lam, t — after checking the layout they rely on."""
+        d = self.dims
+        N = d.N
+        ux_sizes = [d.nu[k] + d.nx[k] + 2 * d.ns[k] for k in range(N + 1)]
+        pi_sizes = [d.nx[k + 1] for k in range(N)]
+        c_sizes = [2 * d.nb[k] + 2 * d.ng[k] + 2 * d.ns[k] for k in range(N + 1)]
+        self._ux_off = np.concatenate([[0], np.cumsum(ux_sizes)]).astype(int)
+        self._pi_off = np.concatenate([[0], np.cumsum(pi_sizes)]).astype(int)
+        self._lam_off = np.concatenate([[0], np.cumsum(c_sizes)]).astype(int)
+
+        fields = (ctypes.c_void_p * 5).from_address(self._sol)
+        dim_ptr, ux_arr, pi_arr, lam_arr, t_arr = (int(p or 0) for p in fields)
+        lo, hi = self._sol_mem.address, self._sol_mem.address + self._sol_mem.nbytes
+
+        def fail(what: str) -> None:
+            raise HpipmUnavailable(f"unexpected d_ocp_qp_sol layout in {self._lib.path}: {what}")
+
+        if dim_ptr != self._dim:
+            fail("its dim pointer is not ours")
+        expected_arrays = (ux_arr, ux_arr + (N + 1) * _DVEC_SIZE, ux_arr + (2 * N + 1) * _DVEC_SIZE,
+                           ux_arr + (3 * N + 2) * _DVEC_SIZE)  # fmt: skip
+        if (ux_arr, pi_arr, lam_arr, t_arr) != expected_arrays or not lo <= ux_arr < t_arr + (
+            N + 1
+        ) * _DVEC_SIZE <= hi:
+            fail("vector structs are not where the layout puts them")
+
+        ranges = []
+
+        def view(array: int, sizes: list[int], what: str) -> np.ndarray:
+            total = sum(sizes)
+            first_pa = ctypes.c_void_p.from_address(array + _DVEC_PA_OFFSET).value or 0
+            offset = 0
+            for k, size in enumerate(sizes):
+                base = array + k * _DVEC_SIZE
+                m = ctypes.c_int.from_address(base + _DVEC_M_OFFSET).value
+                pa = ctypes.c_void_p.from_address(base + _DVEC_PA_OFFSET).value or 0
+                if m != size:
+                    fail(f"{what}[{k}] has size {m}, expected {size}")
+                if size and pa != first_pa + 8 * offset:
+                    fail(f"{what}[{k}] is not contiguous with stage 0")
+                offset += size
+            if total == 0:
+                return np.zeros(0)
+            if not (lo <= first_pa and first_pa + 8 * total <= hi):
+                fail(f"{what} points outside the solution's memory")
+            ranges.append((first_pa, first_pa + 8 * total))
+            return np.ctypeslib.as_array((ctypes.c_double * total).from_address(first_pa))
+
+        self._ux = view(ux_arr, ux_sizes, "ux")
+        self._pi = view(pi_arr, pi_sizes, "pi")
+        self._lam = view(lam_arr, c_sizes, "lam")
+        self._t = view(t_arr, c_sizes, "t")
+        ranges.sort()
+        if any(a[1] > b[0] for a, b in zip(ranges, ranges[1:], strict=False)):
+            fail("solution vectors overlap")
+        # position in lam/t of every lower/upper bound, in the order lbu, lbx, lg of all stages (each
+        # field's flat buffer in turn), to compare against the bound buffers in one go
+        lo_pos, up_pos = [], []
+        for part in ("u", "x", "g"):
+            for k in range(N + 1):
+                nbu, nb, ng = d.nbu[k], d.nb[k], d.ng[k]
+                start = {"u": 0, "x": nbu, "g": nb}[part]
+                count = {"u": nbu, "x": d.nbx[k], "g": ng}[part]
+                base = self._lam_off[k]
+                lo_pos += [base + start + i for i in range(count)]
+                up_pos += [base + nb + ng + start + i for i in range(count)]
+        self._pair_index = (np.asarray(lo_pos, dtype=np.intp), np.asarray(up_pos, dtype=np.intp))
+        self._x_index = np.concatenate(
+            [self._ux_off[k] + d.nu[k] + np.arange(d.nx[k]) for k in range(N + 1)]
+        ).astype(np.intp)
+        self._u_index = np.concatenate([self._ux_off[k] + np.arange(d.nu[k]) for k in range(N)]).astype(
+            np.intp
+        )
+
+    # -------------------------------------------------------------------------------------- self check
+
+    def _self_check(self) -> None:
+        """Push a pattern, read it back through HPIPM's getters, then restore the defaults."""
+        d = self.dims
+        rng = np.random.default_rng(12345)
+        saved = {name: buf.flat.copy() for name, buf in self._buf.items()}
+        saved_mask = {name: m.copy() for name, m in self._mask.items()}
+        for name in ("A", "B", "b", "S", "q", "r", "C", "D", "Zl", "Zu", "zl", "zu", "ls", "us"):
+            self._buf[name].flat[:] = rng.standard_normal(self._buf[name].flat.shape)
+        for name in ("Q", "R"):
+            for blk in self._buf[name].blocks:
+                m = rng.standard_normal(blk.shape)
+                blk[:] = m + m.T
+        for name in _BOUNDS:
+            self._buf[name].flat[:] = rng.standard_normal(self._buf[name].flat.shape)
+            self._mask[name][:] = rng.integers(0, 2, self._mask[name].shape)
+        for k in range(d.N + 1):
+            self._buf["idxbx"].blocks[k][:] = rng.permutation(d.nx[k])[: d.nbx[k]]
+            self._buf["idxbu"].blocks[k][:] = rng.permutation(d.nu[k])[: d.nbu[k]]
+            idxs = np.concatenate([
+                rng.permutation(d.nbu[k])[: d.nsbu[k]],
+                d.nbu[k] + rng.permutation(d.nbx[k])[: d.nsbx[k]],
+                d.nb[k] + rng.permutation(d.ng[k])[: d.nsg[k]],
+            ])  # fmt: skip
+            self._buf["idxs"].blocks[k][:] = rng.permutation(idxs)
+        self._update_idxs_rev(range(d.N + 1))
+        self._dirty.update(_FIELDS)
+        self._mask_dirty.update(_BOUNDS)
+        self._push()
+        # a second push must leave the masks alone
+        self._dirty.update(_FIELDS)
+        self._push()
+        self._compare_with_getters()
+        for name, flat in saved.items():
+            self._buf[name].flat[:] = flat
+        for name, m in saved_mask.items():
+            self._mask[name][:] = m
+        self._maps_valid = False
+        self._dirty.update(_FIELDS)
+        self._mask_dirty.update(_BOUNDS)
+        self._check_solution_views()
+
+    def _compare_with_getters(self) -> None:
+        d = self.dims
+        lib = self._lib
+        for name in ("nx", "nu", "nbx", "nbu", "ng", "ns"):
+            getter = getattr(lib, f"d_ocp_qp_dim_get_{name}")
+            for k in range(d.N + 1):
+                getter(self._dim, k, ctypes.addressof(self._c_int))
+                if self._c_int.value != getattr(d, name)[k]:
+                    raise HpipmUnavailable(f"dim {name}[{k}] reads back {self._c_int.value}")
+
+        def read(fn: str, k: int, shape: tuple[int, ...], dtype: type = np.float64) -> np.ndarray:
+            # the getters write column-major matrices
+            out = np.zeros(shape[::-1], dtype=dtype)
+            if out.size:
+                getattr(lib, fn)(k, self._qp, out.ctypes.data)
+            return out.T
+
+        for name in ("A", "B", "b", "Q", "S", "R", "q", "r", "C", "D", "lg", "ug", "Zl", "Zu", "zl", "zu",
+                     "lbx", "ubx", "lbu", "ubu", "idxs_rev"):  # fmt: skip
+            buf = self._buf[name]
+            dtype = np.int32 if name == "idxs_rev" else np.float64
+            for i, k in enumerate(buf.stages):
+                got = read(f"d_ocp_qp_get_{name}", k, buf.shapes[i], dtype)
+                if not np.array_equal(got, buf.blocks[i]):
+                    raise HpipmUnavailable(
+                        f"stage {k}, field {name}: HPIPM reads back other data than was set"
+                    )
+        for name, fn in (("ls", "d_ocp_qp_get_lls"), ("us", "d_ocp_qp_get_lus")):
+            for k in range(d.N + 1):
+                if not np.array_equal(read(fn, k, (d.ns[k],)), self._buf[name].blocks[k]):
+                    raise HpipmUnavailable(
+                        f"stage {k}, field {name}: HPIPM reads back other data than was set"
+                    )
+        for name in _BOUNDS:
+            buf = self._buf[name]
+            for i, k in enumerate(buf.stages):
+                got = read(f"d_ocp_qp_get_{name}_mask", k, buf.shapes[i])
+                want = self._mask[name][buf.offsets[i] : buf.offsets[i + 1]]
+                if not np.array_equal(got, want):
+                    raise HpipmUnavailable(
+                        f"stage {k}, {name} mask: HPIPM reads back other data than was set"
+                    )
+        for k in range(d.N + 1):
+            idxb = read("d_ocp_qp_get_idxb", k, (d.nb[k],), np.int32)
+            want = np.concatenate([self._buf["idxbu"].blocks[k], d.nu[k] + self._buf["idxbx"].blocks[k]])
+            if not np.array_equal(idxb, want):
+                raise HpipmUnavailable(
+                    f"stage {k}, idxbx/idxbu: HPIPM reads back other indices than were set"
+                )
+
+    def _check_solution_views(self) -> None:
+        """Raw views and public getters must see the same numbers."""
+        d = self.dims
+        for view in (self._ux, self._pi, self._lam):
+            view[:] = np.arange(1, view.size + 1, dtype=float)
+        for k in range(d.N + 1):
+            o = self._ux_off[k]
+            nu, nx, ns = d.nu[k], d.nx[k], d.ns[k]
+            checks = [
+                (self.u(k), self._ux[o : o + nu]),
+                (self.x(k), self._ux[o + nu : o + nu + nx]),
+                (self.sl(k), self._ux[o + nu + nx : o + nu + nx + ns]),
+                (self.su(k), self._ux[o + nu + nx + ns : o + nu + nx + 2 * ns]),
+            ]
+            if k < d.N:
+                checks.append((self.pi(k), self._pi[self._pi_off[k] : self._pi_off[k + 1]]))
+            lam = self.lam(k)
+            c = self._lam[self._lam_off[k] : self._lam_off[k + 1]]
+            nbu, nb, ng = d.nbu[k], d.nb[k], d.ng[k]
+            checks += [
+                (lam["lbu"], c[:nbu]),
+                (lam["lbx"], c[nbu:nb]),
+                (lam["lg"], c[nb : nb + ng]),
+                (lam["ubu"], c[nb + ng : nb + ng + nbu]),
+                (lam["ubx"], c[nb + ng + nbu : 2 * nb + ng]),
+                (lam["ug"], c[2 * nb + ng : 2 * nb + 2 * ng]),
+                (lam["ls"], c[2 * nb + 2 * ng : 2 * nb + 2 * ng + ns]),
+                (lam["us"], c[2 * nb + 2 * ng + ns :]),
+            ]
+            for public, raw in checks:
+                if not np.array_equal(public, raw):
+                    raise HpipmUnavailable(f"stage {k}: raw solution layout disagrees with HPIPM's getters")
+        for view in (self._ux, self._pi, self._lam, self._t):
+            view[:] = 0.0
