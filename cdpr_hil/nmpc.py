@@ -191,16 +191,23 @@ class IpoptBackend:
 _SLACK_L2 = 1.0
 
 
-BACKENDS = {"ipopt": IpoptBackend}
+def _rti_backend(ocp: Ocp, **options: object) -> OcpSolverBackend:
+    from cdpr_hil.rti import RtiBackend  # it builds on this module
+
+    return RtiBackend(ocp, **options)  # type: ignore[arg-type]
+
+
+BACKENDS = {"rti": _rti_backend, "ipopt": IpoptBackend}
+DEFAULT_SOLVER = "rti"
 
 
 def make_backend(name: str, ocp: Ocp, **options: object) -> OcpSolverBackend:
-    """A solver backend by name: ``ipopt`` (the paper's reference) or a registered fast backend."""
+    """A solver backend by name: ``rti`` (real time, the default) or ``ipopt`` (the paper's reference)."""
     try:
-        cls = BACKENDS[name]
+        factory = BACKENDS[name]
     except KeyError:
         raise ValueError(f"unknown solver {name!r}: use one of {', '.join(BACKENDS)}") from None
-    return cls(ocp, **options)  # type: ignore[arg-type]
+    return factory(ocp, **options)  # type: ignore[operator]
 
 
 @dataclass(frozen=True)
