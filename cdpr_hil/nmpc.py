@@ -248,7 +248,11 @@ class NmpcController:
 
     def initial_guess(self, s0: np.ndarray) -> Plan:
         if self._plan is not None:
-            return self._plan.shifted(self.ocp, s0)
+            # Shifted once per step since the plan was made, so stage 0 lines up with now.
+            guess = self._plan
+            for _ in range(self._plan_age + 1):
+                guess = guess.shifted(self.ocp, s0)
+            return guess
         # First step: hold the current torque; the states follow from it.
         inputs = np.zeros((self.ocp.horizon, self.ocp.nu))
         return Plan(self.ocp.rollout(s0, inputs), inputs)
