@@ -1,0 +1,1065 @@
+"""Live telemetry with rerun: see the rig fly, during the run and afterwards.
+
+The control loop owns one sink and calls, every cycle, ``sink.log_cycle(CycleRecord(...))``; on state
+changes and faults ``sink.log_event(t_s, severity, text)`` and ``sink.log_winch_states(t_s, states)``.
+Those calls only append to a bounded in-memory queue (a full queue drops the record and counts it), so
+the loop is never blocked by the file system, the network or a slow viewer. A background thread drains
+the queue every ``flush_period_s``, converts each batch to rerun's columnar form (``send_columns``) and
+hands it to rerun, whose own Rust threads encode and write it. A run without telemetry uses
+:class:`NullSink`, which has the same methods and does nothing, so the loop never branches.
+
+This module owns every entity path (see :class:`Paths`); the tree reads as the documentation::
+
+    world                          ViewCoordinates (z up), static
+    world/frame                    the frame: winch polygon, posts, floor polygon at z_min (static)
+    world/workspace                static-workspace outline at a few heights (static)
+    world/winches/1..n             winch (cable exit point) positions, labelled (static)
+    world/cables/1..n              winch → payload, coloured by tension (grey slack, red near the limit)
+    world/payload                  measured payload position
+    world/goal                     the goal the controller tracks
+    world/plan                     the NMPC's predicted positions over its horizon (every k-th cycle)
+    plots/position/{x,y,z}/{measured,goal}    m
+    plots/jerk/{x,y,z}, plots/jerk/limits     m/s³ (limits: ±jerk_max)
+    plots/torque/1..n, plots/torque/limits    N·m
+    plots/tension/1..n, plots/tension/limits  N
+    plots/torque_rate/1..n, plots/torque_rate/limits   N·m/s
+    plots/timing/{solve_ms,cycle_slack_ms,feedback_latency_ms}
+    plots/health/{frames_rejected,fallback,telemetry_dropped}
+    events                         TextLog: state changes and faults, with severity
+    drives/1..n                    StateChange: each winch's drive state
+
+Timelines: ``loop_time`` (duration, the loop's ``t_s``) and ``cycle`` (sequence, the cycle index).
+``events`` and ``drives`` carry ``loop_time`` only.
+
+Where it goes (:func:`open_sink`): an ``.rrd`` file (rerun's FileSink), optionally a spawned native
+viewer, and for the rig PC a gRPC server plus a web viewer that a laptop on the network opens by URL.
+:func:`view` opens a recorded file (``cdpr-hil view FILE.rrd``).
+"""
+
+from __future__ import annotations
+
+import atexit
+import math
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Literal, Protocol
+from urllib.parse import quote
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+import rerun.blueprint as rrb
+
+from cdpr_hil import model
+from cdpr_hil.config import RigConfig
+
+Severity = Literal["trace", "debug", "info", "warn", "error", "critical"]
+
+TIMELINE_TIME = "loop_time"
+TIMELINE_CYCLE = "cycle"
+APPLICATION_ID = "cdpr-hil"
+AXES = ("x", "y", "z")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# What the loop hands over
+# ---------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class CycleRecord:
+    """One control cycle, as the loop saw it. SI units; arrays are read, never copied, so the loop must
+    not write into them after logging (pass fresh arrays, as ``simulate`` and the controller do)."""
+
+    cycle: int
+    t_s: float
+    position_m: np.ndarray  # (3,) measured / estimated payload position
+    velocity_mps: np.ndarray  # (3,)
+    goal_m: np.ndarray  # (3,) the goal at this cycle
+    torque_nm: np.ndarray  # (n,) commanded motor torques
+    tension_n: np.ndarray  # (n,) cable tensions (torque / drum radius, or measured)
+    torque_rate_nmps: np.ndarray  # (n,)
+    jerk_mps3: np.ndarray  # (3,)
+    plan_positions_m: np.ndarray | None = None  # (k, 3) the NMPC's predicted positions, stage 0..N
+    solve_ms: float = math.nan
+    cycle_slack_ms: float = math.nan  # period minus the time the cycle used; negative = overrun
+    feedback_latency_ms: float = math.nan  # age of the newest feedback frame when the cycle used it
+    frames_rejected: int = 0  # cumulative since the start, so a dropped record loses no count
+    fallback: bool = False  # the torque came from an earlier plan, not this cycle's solve
+
+
+@dataclass(frozen=True)
+class TelemetryStats:
+    """What the sink did, for the run's summary and the benchmark."""
+
+    cycles_enqueued: int
+    cycles_logged: int
+    cycles_dropped: int  # the queue was full
+    cycles_lost: int  # malformed, or in a batch rerun refused (see errors, last_error)
+    events_logged: int
+    events_dropped: int
+    enqueue_mean_us: float  # the loop's side: cost of log_cycle
+    enqueue_p99_us: float  # over the last _COST_SAMPLES calls
+    enqueue_max_us: float
+    batches: int
+    background_s: float  # wall time the background thread spent converting and logging
+    background_cpu_s: float  # CPU time of the background thread
+    errors: int  # malformed records and failed batches (the thread carries on)
+    last_error: str | None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+class Telemetry(Protocol):
+    """What the loop calls; :class:`TelemetrySink` and :class:`NullSink` both provide it."""
+
+    def log_cycle(self, record: CycleRecord) -> None: ...
+    def log_event(self, t_s: float, severity: Severity, text: str) -> None: ...
+    def log_winch_states(self, t_s: float, states: Sequence[object]) -> None: ...
+    def stats(self) -> TelemetryStats: ...
+    def close(self, timeout_s: float = 10.0) -> None: ...
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The entity tree: every path, named once
+# ---------------------------------------------------------------------------------------------------------
+
+
+class Paths:
+    """Every entity path this module logs to. Winches, cables and drives are numbered from 1, in the order
+    of ``RigConfig.rig.winches_m``."""
+
+    world = "world"
+    frame = "world/frame"
+    workspace = "world/workspace"
+    payload = "world/payload"
+    goal = "world/goal"
+    plan = "world/plan"
+    plots = "plots"
+    position = "plots/position"
+    jerk = "plots/jerk"
+    jerk_limits = "plots/jerk/limits"
+    torque = "plots/torque"
+    torque_limits = "plots/torque/limits"
+    tension = "plots/tension"
+    tension_limits = "plots/tension/limits"
+    torque_rate = "plots/torque_rate"
+    torque_rate_limits = "plots/torque_rate/limits"
+    timing = "plots/timing"
+    solve_ms = "plots/timing/solve_ms"
+    cycle_slack_ms = "plots/timing/cycle_slack_ms"
+    feedback_latency_ms = "plots/timing/feedback_latency_ms"
+    health = "plots/health"
+    frames_rejected = "plots/health/frames_rejected"
+    fallback = "plots/health/fallback"
+    telemetry_dropped = "plots/health/telemetry_dropped"
+    events = "events"
+    drives = "drives"
+
+    @staticmethod
+    def winch(i: int) -> str:
+        return f"world/winches/{i + 1}"
+
+    @staticmethod
+    def cable(i: int) -> str:
+        return f"world/cables/{i + 1}"
+
+    @staticmethod
+    def position_axis(axis: str, which: Literal["measured", "goal"]) -> str:
+        return f"{Paths.position}/{axis}/{which}"
+
+    @staticmethod
+    def jerk_axis(axis: str) -> str:
+        return f"{Paths.jerk}/{axis}"
+
+    @staticmethod
+    def torque_of(i: int) -> str:
+        return f"{Paths.torque}/{i + 1}"
+
+    @staticmethod
+    def tension_of(i: int) -> str:
+        return f"{Paths.tension}/{i + 1}"
+
+    @staticmethod
+    def torque_rate_of(i: int) -> str:
+        return f"{Paths.torque_rate}/{i + 1}"
+
+    @staticmethod
+    def drive(i: int) -> str:
+        return f"{Paths.drives}/{i + 1}"
+
+
+def entity_paths(n_winches: int) -> list[str]:
+    """Every entity path a sink for ``n_winches`` logs to (without the leading ``/``)."""
+    n = range(n_winches)
+    return [
+        Paths.world,
+        Paths.frame,
+        Paths.workspace,
+        *(Paths.winch(i) for i in n),
+        *(Paths.cable(i) for i in n),
+        Paths.payload,
+        Paths.goal,
+        Paths.plan,
+        *(Paths.position_axis(a, w) for a in AXES for w in ("measured", "goal")),
+        *(Paths.jerk_axis(a) for a in AXES),
+        Paths.jerk_limits,
+        *(Paths.torque_of(i) for i in n),
+        Paths.torque_limits,
+        *(Paths.tension_of(i) for i in n),
+        Paths.tension_limits,
+        *(Paths.torque_rate_of(i) for i in n),
+        Paths.torque_rate_limits,
+        Paths.solve_ms,
+        Paths.cycle_slack_ms,
+        Paths.feedback_latency_ms,
+        Paths.frames_rejected,
+        Paths.fallback,
+        Paths.telemetry_dropped,
+        Paths.events,
+        *(Paths.drive(i) for i in n),
+    ]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Pure helpers: colours, the static workspace outline, records from a finished simulation
+# ---------------------------------------------------------------------------------------------------------
+
+_SLACK_RGBA = np.array([140, 140, 140, 255], dtype=np.uint8)
+_NEAR_LIMIT_RGBA = np.array([235, 20, 20, 255], dtype=np.uint8)
+# Blue → green → orange over the usable range; red is kept for "near the limit" alone.
+_TENSION_STOPS = np.array([0.0, 0.5, 1.0])
+_TENSION_RGB = np.array([[40, 110, 255], [30, 200, 90], [255, 165, 0]], dtype=float)
+_PALETTE = np.array(
+    [[31, 119, 180], [255, 127, 14], [44, 160, 44], [148, 103, 189], [140, 86, 75], [227, 119, 194],
+     [23, 190, 207], [188, 189, 34]],
+    dtype=np.uint8,
+)  # fmt: skip
+_LIMIT_RGBA = [214, 39, 40, 255]
+_DRIVE_STATE_RGBA = {
+    # The names of firmware_protocol.messages.DriveState; an unknown name gets the viewer's own colour.
+    "BOOT": [150, 150, 150, 255],
+    "DISARMED": [70, 130, 220, 255],
+    "ARMED": [40, 180, 80, 255],
+    "FAULT": [230, 40, 40, 255],
+    "ESTOP": [200, 0, 200, 255],
+}
+_DRIVE_STATE_SEVERITY: dict[str, Severity] = {"FAULT": "error", "ESTOP": "critical"}
+
+
+def cable_colors(
+    cfg: RigConfig, tension_n: np.ndarray, slack_n: float = 0.5, near_limit: float = 0.9
+) -> np.ndarray:
+    """RGBA (uint8) per cable for tensions of any shape (..., n): grey when slack (within ``slack_n`` of the
+    lowest tension the torque limits allow), red from ``near_limit`` of the highest, a blue-green-orange
+    ramp between (on the square root of the fraction, so the few-newton hover tensions are not all one
+    blue on a 200 N scale)."""
+    r = cfg.rig.winch_radius_m
+    lo, hi = cfg.limits.torque_min_nm / r, cfg.limits.torque_max_nm / r
+    t = np.asarray(tension_n, dtype=float)
+    frac = np.clip((t - lo) / (hi - lo), 0.0, 1.0)
+    ramp = np.clip(np.sqrt(frac / near_limit), 0.0, 1.0)
+    rgb = np.stack([np.interp(ramp, _TENSION_STOPS, _TENSION_RGB[:, c]) for c in range(3)], axis=-1)
+    rgba = np.concatenate([rgb, np.full((*t.shape, 1), 255.0)], axis=-1).astype(np.uint8)
+    rgba[t <= lo + slack_n] = _SLACK_RGBA
+    rgba[frac >= near_limit] = _NEAR_LIMIT_RGBA
+    return rgba
+
+
+@lru_cache(maxsize=8)
+def static_workspace_outline(
+    cfg: RigConfig, heights: int = 3, rays: int = 16, bisection_steps: int = 6
+) -> tuple[np.ndarray, ...]:
+    """Line strips outlining the static workspace (:func:`cdpr_hil.model.in_static_workspace`): one closed
+    loop per height, found by bisection along ``rays`` horizontal rays from below the winches' centroid,
+    plus vertical ribs joining the loops. Each QP costs about 1 ms, so this is computed once per rig and
+    cached (heights × rays × (bisection_steps + 1) QPs: 336 by default)."""
+    w = cfg.rig.winches_array
+    centre = w[:, :2].mean(axis=0)
+    reach = 1.25 * float(np.max(np.linalg.norm(w[:, :2] - centre, axis=1)))
+    lim = cfg.limits
+    zs = lim.z_min_m + (np.arange(heights) + 0.5) / heights * (lim.z_max_m - lim.z_min_m)
+    angles = np.linspace(0.0, 2.0 * np.pi, rays, endpoint=False)
+    directions = np.column_stack([np.cos(angles), np.sin(angles)])
+    loops = []
+    for z in zs:
+        if not model.in_static_workspace(cfg, np.array([*centre, z])):
+            continue  # nothing to outline at this height
+        radii = np.empty(rays)
+        for k, d in enumerate(directions):
+            lo, hi = 0.0, reach
+            if model.in_static_workspace(cfg, np.array([*(centre + hi * d), z])):
+                radii[k] = hi  # reaches beyond the drawn extent; cap it there
+                continue
+            for _ in range(bisection_steps):
+                mid = 0.5 * (lo + hi)
+                if model.in_static_workspace(cfg, np.array([*(centre + mid * d), z])):
+                    lo = mid
+                else:
+                    hi = mid
+            radii[k] = lo
+        pts = np.column_stack([centre + radii[:, None] * directions, np.full(rays, z)])
+        loops.append(np.vstack([pts, pts[:1]]))
+    ribs = [np.stack([loop[k] for loop in loops]) for k in range(rays)] if len(loops) > 1 else []
+    strips = tuple(loops + ribs)
+    for s in strips:
+        s.setflags(write=False)  # shared through the cache
+    return strips
+
+
+def frame_outline(cfg: RigConfig) -> list[np.ndarray]:
+    """Line strips of the frame: the polygon through the winches, a post from each winch down to the
+    lowest allowed height, and the floor polygon there."""
+    w = cfg.rig.winches_array
+    centre = w[:, :2].mean(axis=0)
+    order = np.argsort(np.arctan2(w[:, 1] - centre[1], w[:, 0] - centre[0]))
+    top = w[order]
+    floor = top.copy()
+    floor[:, 2] = cfg.limits.z_min_m
+    strips = [np.vstack([top, top[:1]]), np.vstack([floor, floor[:1]])]
+    strips += [np.stack([a, b]) for a, b in zip(top, floor, strict=True)]
+    return strips
+
+
+def records_from_result(cfg: RigConfig, result: Any, step_s: float | None = None) -> list[CycleRecord]:
+    """The cycles of a finished :func:`cdpr_hil.closed_loop.simulate` run, to log it afterwards.
+
+    Cycle k is what the loop saw and did at ``times_s[k]``: the state it measured, the goal, the command.
+    Cycle slack is the step minus the solve time (the budget left had the loop run in real time). There is
+    no plan in a ``ClosedLoopResult``, so ``plan_positions_m`` is None."""
+    h = float(result.times_s[1] - result.times_s[0]) if step_s is None else step_s
+    r = cfg.rig.winch_radius_m
+    out = []
+    for k in range(len(result.torque_nm)):
+        solve_ms = float(result.solve_s[k]) * 1e3
+        out.append(
+            CycleRecord(
+                cycle=k,
+                t_s=float(result.times_s[k]),
+                position_m=result.states[k, :3],
+                velocity_mps=result.states[k, 3:6],
+                goal_m=result.goals_m[k],
+                torque_nm=result.torque_nm[k],
+                tension_n=result.torque_nm[k] / r,
+                torque_rate_nmps=result.torque_rate_nmps[k],
+                jerk_mps3=result.jerk_mps3[k],
+                solve_ms=solve_ms,
+                cycle_slack_ms=h * 1e3 - solve_ms,
+                fallback=bool(result.fallback[k]),
+            )
+        )
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The default layout
+# ---------------------------------------------------------------------------------------------------------
+
+
+def default_blueprint(cfg: RigConfig, plot_window_s: float | None = 10.0) -> rrb.Blueprint:
+    """3D scene with events and drive states below it; the tracking plots; torques and timing.
+
+    ``plot_window_s`` makes the time series scroll with the time cursor (live view); None shows the run."""
+    w = cfg.rig.winches_array
+    centre = np.array([*w[:, :2].mean(axis=0), 0.5 * (cfg.limits.z_min_m + float(w[:, 2].max()))])
+    span = float(np.ptp(w[:, :2], axis=0).max()) or 1.0
+    eye = centre + span * np.array([1.3, -1.6, 0.9])
+
+    def series(origin: str, name: str) -> rrb.TimeSeriesView:
+        ranges = None
+        if plot_window_s is not None:
+            ranges = rrb.VisibleTimeRange(
+                TIMELINE_TIME,
+                start=rrb.TimeRangeBoundary.cursor_relative(seconds=-plot_window_s),
+                end=rrb.TimeRangeBoundary.cursor_relative(),
+            )
+        return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=ranges)
+
+    scene = rrb.Spatial3DView(
+        origin=Paths.world,
+        name="rig",
+        eye_controls=rrb.EyeControls3D(position=eye, look_target=centre, eye_up=(0.0, 0.0, 1.0)),
+    )
+    left = rrb.Vertical(
+        scene,
+        rrb.Horizontal(
+            rrb.TextLogView(origin=Paths.events, name="events"),
+            rrb.StateTimelineView(origin=Paths.drives, name="drive states"),
+        ),
+        row_shares=[3.0, 1.0],
+    )
+    tracking = rrb.Vertical(
+        *(series(f"{Paths.position}/{a}", f"{a} vs goal [m]") for a in AXES),
+        series(Paths.jerk, "jerk [m/s³]"),
+        name="tracking",
+    )
+    actuation = rrb.Vertical(
+        rrb.Tabs(
+            series(Paths.torque, "torque [N·m]"),
+            series(Paths.tension, "tension [N]"),
+            series(Paths.torque_rate, "torque rate [N·m/s]"),
+        ),
+        series(Paths.timing, "timing [ms]"),
+        series(Paths.health, "frames rejected · fallback · telemetry drops"),
+        row_shares=[2.0, 1.5, 1.0],
+        name="actuation and timing",
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(left, tracking, actuation, column_shares=[2.2, 1.3, 1.3]),
+        rrb.TimePanel(timeline=TIMELINE_TIME),
+        collapse_panels=False,
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The sinks
+# ---------------------------------------------------------------------------------------------------------
+
+_COST_SAMPLES = 4096  # a power of two: the ring index is a mask
+
+
+@dataclass(frozen=True, slots=True)
+class _Event:
+    t_s: float
+    level: str
+    text: str
+
+
+@dataclass(frozen=True, slots=True)
+class _WinchStates:
+    t_s: float
+    states: tuple[str, ...]
+
+
+def _state_name(state: object) -> str:
+    name = getattr(state, "name", None)  # an IntEnum such as DriveState
+    return name if isinstance(name, str) else str(state)
+
+
+class _ScalarTable:
+    """Every time series of a batch as a few Arrow record batches, one column per entity.
+
+    ``send_columns`` costs ~0.1 ms of Python per entity whatever the row count, and there are 31 series
+    on a four-winch rig; one record batch carrying several entities (the entity path is in each column's
+    ``rerun:*`` metadata, as rerun's own chunks carry it) costs ~2.5× less per batch. The series are split
+    into groups of ``per_send`` so that each call holds the GIL for a short while only."""
+
+    def __init__(self, widths: dict[str, int], per_send: int) -> None:
+        desc = next(iter(rr.Scalars.columns(scalars=[0.0]))).component_descriptor()
+        index_fields = [
+            pa.field(TIMELINE_TIME, pa.duration("ns"), metadata=_index_meta(TIMELINE_TIME)),
+            pa.field(TIMELINE_CYCLE, pa.int64(), metadata=_index_meta(TIMELINE_CYCLE)),
+        ]
+        paths = list(widths)
+        self.widths = widths
+        self.groups = [paths[i : i + max(per_send, 1)] for i in range(0, len(paths), max(per_send, 1))]
+        self.schemas = [
+            pa.schema(
+                index_fields
+                + [
+                    pa.field(
+                        f"/{p}:{desc.component}",
+                        pa.list_(pa.float64()),
+                        metadata={
+                            rr.SORBET_ENTITY_PATH: f"/{p}".encode(),
+                            rr.SORBET_ARCHETYPE_NAME: desc.archetype.encode(),
+                            rr.SORBET_COMPONENT: desc.component.encode(),
+                            rr.SORBET_COMPONENT_TYPE: desc.component_type.encode(),
+                        },
+                    )
+                    for p in group
+                ]
+            )
+            for group in self.groups
+        ]
+
+    def send(
+        self,
+        rec: rr.RecordingStream,
+        times: np.ndarray,
+        cycles: np.ndarray,
+        values: dict[str, np.ndarray],
+        pause: Any,
+    ) -> None:
+        m = len(cycles)
+        t = pa.array(times, pa.duration("ns"))
+        c = pa.array(cycles, pa.int64())
+        offsets = {w: pa.array(np.arange(m + 1, dtype=np.int32) * w) for w in set(self.widths.values())}
+        for group, schema in zip(self.groups, self.schemas, strict=True):
+            arrays = [t, c]
+            for p in group:
+                flat = pa.array(np.ascontiguousarray(values[p], dtype=float).ravel())
+                arrays.append(pa.ListArray.from_arrays(offsets[self.widths[p]], flat))
+            rr.send_record_batch(pa.RecordBatch.from_arrays(arrays, schema=schema), recording=rec)
+            pause()
+
+
+def _durations_ns(t_s: np.ndarray) -> np.ndarray:
+    # Rounded, not truncated as a float-seconds TimeColumn is (0.29 s would become 289 999 999 ns), so that
+    # every entity of one cycle has the same time and it matches round(t_s * 1e9).
+    return np.round(np.asarray(t_s, dtype=float) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+
+
+def _index_meta(name: str) -> dict[bytes, bytes]:
+    return {rr.RERUN_KIND: rr.RERUN_KIND_INDEX, rr.SORBET_INDEX_NAME: name.encode()}
+
+
+class NullSink:
+    """The sink of a run without telemetry: the same calls, no work."""
+
+    def log_cycle(self, record: CycleRecord) -> None:
+        pass
+
+    def log_event(self, t_s: float, severity: Severity, text: str) -> None:
+        pass
+
+    def log_winch_states(self, t_s: float, states: Sequence[object]) -> None:
+        pass
+
+    def flush(self, timeout_s: float = 10.0) -> bool:
+        return True
+
+    def stats(self) -> TelemetryStats:
+        return TelemetryStats(0, 0, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0, 0.0, 0.0, 0, None)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        pass
+
+    def __enter__(self) -> NullSink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class TelemetrySink:
+    """Telemetry into a rerun :class:`rerun.RecordingStream` whose sinks are already set (see
+    :func:`open_sink`). The loop's calls only enqueue; a daemon thread does the rerun work.
+
+    ``queue_cycles`` bounds the cycle queue (4096 cycles = 20 s at 200 Hz of viewer stall before drops);
+    ``flush_period_s`` is how often the thread wakes (the live view's update rate); ``plan_every`` and
+    ``scene_every`` decimate the horizon line strip and the payload/goal/cable entities (in cycles);
+    ``yield_s`` is a pause between rerun calls that hands the GIL back to the loop (rerun's Python layer
+    holds it for ~0.1–0.3 ms per call; without a pause the loop could wait up to the interpreter's switch
+    interval, 5 ms, for it).
+    """
+
+    def __init__(
+        self,
+        recording: rr.RecordingStream,
+        cfg: RigConfig,
+        *,
+        queue_cycles: int = 4096,
+        queue_events: int = 1024,
+        flush_period_s: float = 0.1,
+        plan_every: int = 5,
+        scene_every: int = 1,
+        max_batch: int = 512,
+        yield_s: float = 1e-4,
+        series_per_send: int = 8,
+        workspace: bool = True,
+        slack_n: float = 0.5,
+        url: str | None = None,
+    ) -> None:
+        if queue_cycles < 1 or queue_events < 1:
+            raise ValueError(f"queue sizes must be >= 1, got {queue_cycles} and {queue_events}")
+        if plan_every < 1 or scene_every < 1:
+            raise ValueError(f"plan_every and scene_every must be >= 1, got {plan_every} and {scene_every}")
+        if not flush_period_s > 0.0:
+            raise ValueError(f"flush_period_s must be positive, got {flush_period_s}")
+        self.recording = recording
+        self.cfg = cfg
+        self.url = url  # the gRPC URL when serving, for the caller to print
+        self._n = cfg.rig.n_winches
+        self._cycles: deque[CycleRecord] = deque()
+        self._events: deque[_Event | _WinchStates] = deque()
+        self._max_cycles = queue_cycles
+        self._max_events = queue_events
+        self._period_s = flush_period_s
+        self._plan_every = plan_every
+        self._scene_every = scene_every
+        self._max_batch = max_batch
+        self._yield_s = yield_s
+        self._series_per_send = series_per_send
+        self._slack_n = slack_n
+        # Written by the loop only.
+        self._enqueued = 0
+        self._dropped = 0
+        self._events_dropped = 0
+        self._cost_ns = [0] * _COST_SAMPLES
+        self._cost_count = 0
+        self._cost_sum_ns = 0
+        self._cost_max_ns = 0
+        # Written by the background thread only.
+        self._logged = 0
+        self._events_logged = 0
+        self._batches = 0
+        self._busy_s = 0.0
+        self._cpu_s = 0.0
+        self._errors = 0
+        self._last_error: str | None = None
+        self._last_plan_cycle: int | None = None
+        self._last_scene_cycle: int | None = None
+        self._drive_states: list[str | None] = [None] * self._n
+        self._lost = 0  # malformed cycles and those of batches that failed (so flush() still ends)
+
+        self._closed = False
+        self._close_lock = threading.Lock()  # taken once, by the first close(), and never released
+        self._closer: int | None = None
+        self._done = threading.Event()
+        self._stop = threading.Event()
+        self._log_static(workspace)
+        self._thread = threading.Thread(target=self._run, name="telemetry", daemon=True)
+        self._thread.start()
+        atexit.register(self.close)
+
+    # -- the loop's side: enqueue only ----------------------------------------------------------------
+
+    def log_cycle(self, record: CycleRecord) -> None:
+        """Hand one cycle over; never blocks. A full queue drops the record (counted in :meth:`stats`)."""
+        t0 = time.perf_counter_ns()
+        if self._closed:
+            return
+        # Single producer: the consumer only shrinks the deque, so this check can only be conservative,
+        # and deque.append is atomic under the GIL; no lock is ever taken on this path.
+        if len(self._cycles) < self._max_cycles:
+            self._cycles.append(record)
+            self._enqueued += 1
+        else:
+            self._dropped += 1
+        dt = time.perf_counter_ns() - t0
+        self._cost_ns[self._cost_count & (_COST_SAMPLES - 1)] = dt
+        self._cost_count += 1
+        self._cost_sum_ns += dt
+        if dt > self._cost_max_ns:
+            self._cost_max_ns = dt
+
+    def log_event(self, t_s: float, severity: Severity, text: str) -> None:
+        """A text log entry (state change, fault, operator action) at the loop's time ``t_s``."""
+        level = str(severity).upper()
+        if level not in ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL"):
+            raise ValueError(
+                f"unknown severity {severity!r}: use trace, debug, info, warn, error or critical"
+            )
+        self._put_event(_Event(float(t_s), level, str(text)))
+
+    def log_winch_states(self, t_s: float, states: Sequence[object]) -> None:
+        """Every winch's drive state (names or enums such as ``DriveState``), in winch order. Only changes
+        are recorded; a change into FAULT or ESTOP also becomes an error event."""
+        if len(states) != self._n:
+            raise ValueError(f"expected {self._n} drive states, one per winch, got {len(states)}")
+        self._put_event(_WinchStates(float(t_s), tuple(_state_name(s) for s in states)))
+
+    def _put_event(self, item: _Event | _WinchStates) -> None:
+        if self._closed:
+            return
+        if len(self._events) < self._max_events:
+            self._events.append(item)
+        else:
+            self._events_dropped += 1
+
+    # -- lifecycle -------------------------------------------------------------------------------------
+
+    def flush(self, timeout_s: float = 10.0) -> bool:
+        """Wait until everything enqueued so far is handed to rerun and rerun has written it; False on
+        timeout. For tests and the end of a run, not for the loop."""
+        deadline = time.monotonic() + timeout_s
+        target = self._enqueued
+        while self._logged + self._lost < target or self._events:
+            if time.monotonic() > deadline or not self._thread.is_alive():
+                return False
+            time.sleep(0.005)
+        try:
+            self.recording.flush(timeout_sec=max(deadline - time.monotonic(), 0.0))
+        except Exception:  # noqa: BLE001 - a flush timeout is reported as False, not raised into the loop
+            return False
+        return True
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Log everything still queued, flush rerun and close its sinks (the file gets its footer).
+
+        Safe to call twice, from atexit, and from a signal handler: a second call from the thread already
+        closing (a handler that interrupted close) returns at once; from another thread it waits for the
+        first to finish."""
+        if not self._close_lock.acquire(blocking=False):  # never blocks: a handler may be calling
+            if self._closer not in (None, threading.get_ident()):
+                self._done.wait(timeout_s)
+            return
+        self._closer = threading.get_ident()
+        self._closed = True
+        try:
+            self._stop.set()
+            self._thread.join(timeout_s)
+            try:
+                self.recording.flush(timeout_sec=timeout_s)
+            except Exception as exc:  # noqa: BLE001 - closing must go on to disconnect
+                self._last_error = f"flush: {exc}"
+            self.recording.disconnect()
+        finally:
+            atexit.unregister(self.close)
+            self._done.set()
+
+    def __enter__(self) -> TelemetrySink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def stats(self) -> TelemetryStats:
+        count = min(self._cost_count, _COST_SAMPLES)
+        recent = np.asarray(self._cost_ns[:count], dtype=float) / 1e3
+        return TelemetryStats(
+            cycles_enqueued=self._enqueued,
+            cycles_logged=self._logged,
+            cycles_dropped=self._dropped,
+            cycles_lost=self._lost,
+            events_logged=self._events_logged,
+            events_dropped=self._events_dropped,
+            enqueue_mean_us=self._cost_sum_ns / self._cost_count / 1e3 if self._cost_count else 0.0,
+            enqueue_p99_us=float(np.percentile(recent, 99)) if count else 0.0,
+            enqueue_max_us=self._cost_max_ns / 1e3,
+            batches=self._batches,
+            background_s=self._busy_s,
+            background_cpu_s=self._cpu_s,
+            errors=self._errors,
+            last_error=self._last_error,
+        )
+
+    # -- the background thread -------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._period_s):
+            self._drain()
+        self._drain()  # what was queued before close()
+
+    def _drain(self) -> None:
+        t0, c0 = time.perf_counter(), time.thread_time()
+        # Only what is queued now: cycles that arrive meanwhile wait for the next period, or each batch
+        # would shrink to the few cycles logged during the previous one, at the same fixed cost per batch.
+        pending = len(self._cycles)
+        while pending > 0:
+            batch = []
+            take = min(pending, self._max_batch)
+            pending -= take
+            for _ in range(take):
+                record = self._cycles.popleft()
+                problem = self._malformed(record)
+                if problem is None:
+                    batch.append(record)
+                else:
+                    # Checked here, not in rerun: rerun would warn and log part of the record.
+                    self._lost += 1
+                    self._errors += 1
+                    self._last_error = f"cycle {record.cycle}: {problem}"
+            if not batch:
+                continue
+            try:
+                self._log_cycles(batch)
+                self._logged += len(batch)
+            except Exception as exc:  # noqa: BLE001 - a failed batch must not end the telemetry
+                self._lost += len(batch)
+                self._errors += 1
+                self._last_error = f"{type(exc).__name__}: {exc}"
+            self._batches += 1
+        if self._events:
+            items = []
+            while self._events:
+                items.append(self._events.popleft())
+            try:
+                self._log_events(items)
+            except Exception as exc:  # noqa: BLE001
+                self._errors += 1
+                self._last_error = f"{type(exc).__name__}: {exc}"
+        self._busy_s += time.perf_counter() - t0
+        self._cpu_s += time.thread_time() - c0
+
+    def _malformed(self, r: CycleRecord) -> str | None:
+        n = self._n
+        for name, shape in (
+            ("position_m", (3,)),
+            ("velocity_mps", (3,)),
+            ("goal_m", (3,)),
+            ("jerk_mps3", (3,)),
+            ("torque_nm", (n,)),
+            ("tension_n", (n,)),
+            ("torque_rate_nmps", (n,)),
+        ):
+            got = np.shape(getattr(r, name))
+            if got != shape:
+                return f"{name} has shape {got}, expected {shape}"
+        plan = r.plan_positions_m
+        if plan is not None and (np.ndim(plan) != 2 or np.shape(plan)[1] < 3):
+            return f"plan_positions_m has shape {np.shape(plan)}, expected (k, 3)"
+        return None
+
+    def _send(self, path: str, indexes: list[rr.TimeColumn], columns: Any) -> None:
+        self.recording.send_columns(path, indexes=indexes, columns=columns)
+        self._pause()
+
+    def _pause(self) -> None:
+        if self._yield_s > 0.0:
+            time.sleep(self._yield_s)  # release the GIL between calls, so the loop gets it at once
+
+    def _log_cycles(self, batch: list[CycleRecord]) -> None:
+        m = len(batch)
+        cycles = np.fromiter((r.cycle for r in batch), dtype=np.int64, count=m)
+        times = _durations_ns(np.fromiter((r.t_s for r in batch), dtype=float, count=m))
+        pos = np.array([r.position_m for r in batch], dtype=float)
+        goal = np.array([r.goal_m for r in batch], dtype=float)
+        torque = np.array([r.torque_nm for r in batch], dtype=float)
+        tension = np.array([r.tension_n for r in batch], dtype=float)
+        rate = np.array([r.torque_rate_nmps for r in batch], dtype=float)
+        jerk = np.array([r.jerk_mps3 for r in batch], dtype=float)
+        values: dict[str, np.ndarray] = {}
+        for j, a in enumerate(AXES):
+            values[Paths.position_axis(a, "measured")] = pos[:, j]
+            values[Paths.position_axis(a, "goal")] = goal[:, j]
+            values[Paths.jerk_axis(a)] = jerk[:, j]
+        for i in range(self._n):
+            values[Paths.torque_of(i)] = torque[:, i]
+            values[Paths.tension_of(i)] = tension[:, i]
+            values[Paths.torque_rate_of(i)] = rate[:, i]
+        for path, lo_hi in self._limit_rows:
+            values[path] = np.tile(lo_hi, (m, 1))
+        values[Paths.solve_ms] = np.array([r.solve_ms for r in batch], dtype=float)
+        values[Paths.cycle_slack_ms] = np.array([r.cycle_slack_ms for r in batch], dtype=float)
+        values[Paths.feedback_latency_ms] = np.array([r.feedback_latency_ms for r in batch], dtype=float)
+        values[Paths.frames_rejected] = np.array([r.frames_rejected for r in batch], dtype=float)
+        values[Paths.fallback] = np.array([r.fallback for r in batch], dtype=float)
+        values[Paths.telemetry_dropped] = np.full(m, float(self._dropped))
+        self._scalars.send(self.recording, times, cycles, values, self._pause)
+
+        # The 3D scene, decimated: a viewer redraws at most at screen rate.
+        rows = self._decimate(cycles, "_last_scene_cycle", self._scene_every)
+        if rows.size:
+            sidx = self._subset(times, cycles, rows)
+            p = pos[rows]
+            self._send(Paths.payload, sidx, rr.Points3D.columns(positions=p))
+            self._send(Paths.goal, sidx, rr.Points3D.columns(positions=goal[rows]))
+            colors = cable_colors(self.cfg, tension[rows], self._slack_n)
+            w = self.cfg.rig.winches_array
+            for i in range(self._n):
+                strips = np.stack([np.broadcast_to(w[i], p.shape), p], axis=1)  # (k, 2, 3)
+                self._send(Paths.cable(i), sidx, rr.LineStrips3D.columns(strips=strips, colors=colors[:, i]))
+        with_plan = np.array([r.plan_positions_m is not None for r in batch])
+        if with_plan.any():
+            rows = self._decimate(cycles, "_last_plan_cycle", self._plan_every, mask=with_plan)
+            if rows.size:
+                strips = [np.asarray(batch[k].plan_positions_m, dtype=np.float32)[:, :3] for k in rows]
+                self._send(
+                    Paths.plan,
+                    self._subset(times, cycles, rows),
+                    rr.LineStrips3D.columns(strips=strips),
+                )
+
+    def _decimate(
+        self, cycles: np.ndarray, attr: str, every: int, mask: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Rows at least ``every`` cycles after the previous one kept (across batches and drops)."""
+        if every == 1 and mask is None:
+            setattr(self, attr, int(cycles[-1]))
+            return np.arange(cycles.size)
+        keep = []
+        last = getattr(self, attr)
+        for k, c in enumerate(cycles):
+            if (mask is None or mask[k]) and (last is None or c - last >= every or c < last):
+                keep.append(k)
+                last = int(c)
+        setattr(self, attr, last)
+        return np.asarray(keep, dtype=int)
+
+    @staticmethod
+    def _subset(times: np.ndarray, cycles: np.ndarray, rows: np.ndarray) -> list[rr.TimeColumn]:
+        """Index columns for some rows of a batch; ``times`` are timedelta64[ns] (see _durations_ns)."""
+        return [
+            rr.TimeColumn(TIMELINE_TIME, duration=times[rows]),
+            rr.TimeColumn(TIMELINE_CYCLE, sequence=cycles[rows]),
+        ]
+
+    def _log_events(self, items: list[_Event | _WinchStates]) -> None:
+        t_ev, levels, texts = [], [], []
+        drive_t: list[list[float]] = [[] for _ in range(self._n)]
+        drive_s: list[list[str]] = [[] for _ in range(self._n)]
+        for item in items:
+            if isinstance(item, _Event):
+                t_ev.append(item.t_s)
+                levels.append(item.level)
+                texts.append(item.text)
+                continue
+            for i, state in enumerate(item.states):
+                old = self._drive_states[i]
+                if state == old:
+                    continue
+                self._drive_states[i] = state
+                drive_t[i].append(item.t_s)
+                drive_s[i].append(state)
+                if old is not None:
+                    sev = _DRIVE_STATE_SEVERITY.get(state, "info")
+                    t_ev.append(item.t_s)
+                    levels.append(sev.upper())
+                    texts.append(f"winch {i + 1}: {old} → {state}")
+        for i in range(self._n):
+            if drive_t[i]:
+                idx = [rr.TimeColumn(TIMELINE_TIME, duration=_durations_ns(np.asarray(drive_t[i])))]
+                self._send(Paths.drive(i), idx, rr.StateChange.columns(state=drive_s[i]))
+        if t_ev:
+            idx = [rr.TimeColumn(TIMELINE_TIME, duration=_durations_ns(np.asarray(t_ev)))]
+            self._send(Paths.events, idx, rr.TextLog.columns(text=texts, level=levels))
+            self._events_logged += len(t_ev)
+
+    # -- what never changes: logged once, before the loop starts ---------------------------------------
+
+    def _log_static(self, workspace: bool) -> None:
+        rec, cfg, n = self.recording, self.cfg, self._n
+        lim, r = cfg.limits, cfg.rig.winch_radius_m
+        w = cfg.rig.winches_array
+        self._limit_rows = [
+            (Paths.torque_limits, np.array([lim.torque_min_nm, lim.torque_max_nm])),
+            (Paths.tension_limits, np.array([lim.torque_min_nm / r, lim.torque_max_nm / r])),
+            (Paths.torque_rate_limits, np.array([-lim.torque_rate_max_nmps, lim.torque_rate_max_nmps])),
+            (Paths.jerk_limits, np.array([-lim.jerk_max_mps3, lim.jerk_max_mps3])),
+        ]
+        series = [Paths.position_axis(a, w) for a in AXES for w in ("measured", "goal")]
+        series += [Paths.jerk_axis(a) for a in AXES]
+        for i in range(n):
+            series += [Paths.torque_of(i), Paths.tension_of(i), Paths.torque_rate_of(i)]
+        series += [Paths.solve_ms, Paths.cycle_slack_ms, Paths.feedback_latency_ms]
+        series += [Paths.frames_rejected, Paths.fallback, Paths.telemetry_dropped]
+        widths = {path: 1 for path in series} | {path: 2 for path, _ in self._limit_rows}
+        self._scalars = _ScalarTable(widths, self._series_per_send)
+        rec.log(Paths.world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log(
+            Paths.frame, rr.LineStrips3D(frame_outline(cfg), colors=[150, 150, 150], radii=0.004), static=True
+        )
+        if workspace:
+            rec.log(
+                Paths.workspace,
+                rr.LineStrips3D(static_workspace_outline(cfg), colors=[90, 170, 255, 110], radii=0.0025),
+                static=True,
+            )
+        for i in range(n):
+            rec.log(
+                Paths.winch(i),
+                rr.Points3D([w[i]], radii=0.025, colors=[230, 230, 230], labels=[f"winch {i + 1}"]),
+                static=True,
+            )
+            rec.log(Paths.cable(i), rr.LineStrips3D.from_fields(radii=[0.004]), static=True)
+        rec.log(Paths.payload, rr.Points3D.from_fields(radii=[0.03], colors=[[255, 140, 0]]), static=True)
+        rec.log(Paths.goal, rr.Points3D.from_fields(radii=[0.02], colors=[[40, 200, 80]]), static=True)
+        rec.log(Paths.plan, rr.LineStrips3D.from_fields(radii=[0.003], colors=[[200, 80, 255]]), static=True)
+
+        def style(path: str, name: str | list[str], color: Any, width: float = 1.5) -> None:
+            names = [name] if isinstance(name, str) else name
+            colors = [color] * len(names) if np.ndim(color) == 1 else color
+            rec.log(
+                path, rr.SeriesLines(names=names, colors=colors, widths=[width] * len(names)), static=True
+            )
+
+        for j, a in enumerate(AXES):
+            style(Paths.position_axis(a, "measured"), f"{a} measured", _PALETTE[0])
+            style(Paths.position_axis(a, "goal"), f"{a} goal", _PALETTE[1])
+            style(Paths.jerk_axis(a), f"jerk {a}", _PALETTE[j])
+        for i in range(n):
+            c = _PALETTE[i % len(_PALETTE)]
+            style(Paths.torque_of(i), f"cable {i + 1}", c)
+            style(Paths.tension_of(i), f"cable {i + 1}", c)
+            style(Paths.torque_rate_of(i), f"cable {i + 1}", c)
+        for path, _ in self._limit_rows:
+            style(path, ["min", "max"], [_LIMIT_RGBA, _LIMIT_RGBA], width=1.0)
+        style(Paths.solve_ms, "solve", _PALETTE[0])
+        style(Paths.cycle_slack_ms, "cycle slack", _PALETTE[2])
+        style(Paths.feedback_latency_ms, "feedback latency", _PALETTE[3])
+        style(Paths.frames_rejected, "frames rejected (total)", _PALETTE[4])
+        style(Paths.fallback, "fallback", _LIMIT_RGBA)
+        style(Paths.telemetry_dropped, "telemetry cycles dropped (total)", _PALETTE[5])
+        states = list(_DRIVE_STATE_RGBA)
+        for i in range(n):
+            rec.log(
+                Paths.drive(i),
+                rr.StateConfiguration(values=states, colors=[_DRIVE_STATE_RGBA[s] for s in states]),
+                static=True,
+            )
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Opening a sink, viewing a file
+# ---------------------------------------------------------------------------------------------------------
+
+
+def open_sink(
+    rrd_path: str | Path | None = None,
+    viewer: bool = False,
+    serve: bool = False,
+    *,
+    cfg: RigConfig | None = None,
+    recording_name: str | None = None,
+    bind_ip: str = "0.0.0.0",
+    grpc_port: int = 9876,
+    web: bool = True,
+    web_port: int = 9090,
+    viewer_port: int = 9876,
+    server_memory_limit: str = "1GiB",
+    plot_window_s: float | None = 10.0,
+    announce: Any = print,
+    **sink_options: Any,
+) -> TelemetrySink | NullSink:
+    """A sink writing to ``rrd_path`` (rerun's file sink), a spawned native viewer (``viewer``) and/or a
+    gRPC server on ``bind_ip:grpc_port`` with a web viewer on ``web_port`` (``serve``, for the rig PC: a
+    laptop on the network opens the printed URL). Nothing asked for gives a :class:`NullSink`.
+
+    ``announce`` receives the URLs to print (``print`` by default; None to keep quiet); the gRPC URL is
+    also ``sink.url``. ``sink_options`` go to :class:`TelemetrySink`."""
+    if rrd_path is None and not viewer and not serve:
+        return NullSink()
+    cfg = cfg or RigConfig()
+    rec = rr.RecordingStream(APPLICATION_ID, make_default=False)
+    # Rows carry their own loop_time and cycle; a wall-clock log_time on each would only grow the file.
+    rec.set_log_time_enabled(False)
+    sinks: list[Any] = []
+    if rrd_path is not None:
+        Path(rrd_path).parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(str(rrd_path)))
+    url = None
+    # A laptop reaches the rig PC by its name; a server bound to one address is reached there.
+    host = socket.gethostname() if bind_ip in ("0.0.0.0", "::") else bind_ip
+    if serve:
+        sinks.append(
+            rr.GrpcServerSink(bind_ip=bind_ip, port=grpc_port, server_memory_limit=server_memory_limit)
+        )
+        url = f"rerun+http://{host}:{grpc_port}/proxy"
+    if viewer:
+        rr.spawn(port=viewer_port, connect=False, recording=rec)
+        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{viewer_port}/proxy"))
+    rec.set_sinks(*sinks, default_blueprint=default_blueprint(cfg, plot_window_s))
+    if recording_name:
+        rec.send_recording_name(recording_name)
+    if url is not None:
+        if web:
+            # Not a sink: it only serves the viewer's HTML and Wasm, and lives until the process exits.
+            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=url)
+        if announce is not None:
+            if web:
+                announce(f"telemetry: open http://{host}:{web_port}/?url={quote(url, safe='')}")
+            announce(f"telemetry: or a native viewer: rerun --connect {url}")
+    return TelemetrySink(rec, cfg, url=url, **sink_options)
+
+
+def view(path: str | Path, web: bool = False) -> int:
+    """Open a recorded ``.rrd`` in the rerun viewer (native, or in the browser with ``web``); blocks until
+    the viewer is closed and returns its exit status."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such recording")
+    args = [sys.executable, "-m", "rerun_cli", str(path)]
+    if web:
+        args.append("--web-viewer")
+    return subprocess.call(args)
