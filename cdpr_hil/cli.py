@@ -49,11 +49,54 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if args.horizon:
         spec = spec.with_(horizon=args.horizon)
 
+    import numpy as np
+
+    from cdpr_hil.telemetry import CycleRecord, open_sink
+
     def progress(k: int, total: int) -> None:
         if k % max(1, total // 20) == 0 or k == total:
             print(f"\r  {k}/{total} steps", end="", file=sys.stderr, flush=True)
 
-    r = simulate(cfg, spec, goal, args.duration, solver=args.solver, plant=args.plant, progress=progress)
+    sink = open_sink(args.rrd, viewer=args.viewer, serve=args.serve, cfg=cfg, recording_name="cdpr-hil sim")
+    radius = cfg.rig.winch_radius_m
+    step_ms = spec.step_s * 1e3
+
+    def observe(k: int, t_s: float, state: np.ndarray, cmd, jerk: np.ndarray) -> None:
+        plan = None if cmd.plan is None else cmd.plan.states[:, :3]
+        solve_ms = cmd.solve_s * 1e3
+        sink.log_cycle(
+            CycleRecord(
+                cycle=k,
+                t_s=t_s,
+                position_m=state[:3],
+                velocity_mps=state[3:6],
+                goal_m=goal.position(t_s),
+                torque_nm=cmd.torque_nm,
+                tension_n=cmd.torque_nm / radius,
+                torque_rate_nmps=cmd.torque_rate_nmps,
+                jerk_mps3=jerk,
+                plan_positions_m=plan,
+                solve_ms=solve_ms,
+                cycle_slack_ms=step_ms - solve_ms,
+                fallback=cmd.fallback,
+            )
+        )
+        if cmd.fallback:
+            sink.log_event(t_s, "warn", f"solve failed ({cmd.status}): previous plan applied")
+
+    with sink:
+        sink.log_event(0.0, "info", f"sim start: {goal.name}, {spec.variant}, {args.solver}")
+        r = simulate(
+            cfg,
+            spec,
+            goal,
+            args.duration,
+            solver=args.solver,
+            plant=args.plant,
+            progress=progress,
+            observer=observe,
+        )
+        sink.log_event(args.duration, "info", "sim end")
     print(file=sys.stderr)
     s = r.summary
     print(
@@ -67,7 +110,15 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         args.summary.parent.mkdir(parents=True, exist_ok=True)
         args.summary.write_text(json.dumps(s, indent=2) + "\n")
         print(f"wrote {args.summary}")
+    if args.rrd:
+        print(f"wrote {args.rrd} (open it with: cdpr-hil view {args.rrd})")
     return EXIT_OK
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from cdpr_hil.telemetry import view
+
+    return int(view(args.file, web=args.web) or 0)
 
 
 def _cmd_protocol(args: argparse.Namespace) -> int:
@@ -108,8 +159,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, default=None, help="override the horizon N")
     p.add_argument("--plant", choices=["euler", "rk4"], default="rk4", help="plant integrator")
     p.add_argument("--summary", type=Path, default=None, help="write the run summary as JSON")
+    p.add_argument("--rrd", type=Path, default=None, help="record rerun telemetry to this .rrd file")
+    p.add_argument("--viewer", action="store_true", help="spawn the rerun viewer and stream to it")
+    p.add_argument("--serve", action="store_true", help="serve telemetry over gRPC + web viewer (prints URL)")
     _add_rig(p)
     p.set_defaults(func=_cmd_sim)
+
+    p = sub.add_parser("view", help="open a recorded .rrd in the rerun viewer")
+    p.add_argument("file", type=Path)
+    p.add_argument("--web", action="store_true", help="open the web viewer instead of the native one")
+    p.set_defaults(func=_cmd_view)
 
     try:
         from firmware_protocol import busload

@@ -13,7 +13,7 @@ import numpy as np
 from cdpr_hil import model
 from cdpr_hil.config import RigConfig
 from cdpr_hil.goals import Goal
-from cdpr_hil.nmpc import NmpcController, make_backend
+from cdpr_hil.nmpc import Command, NmpcController, make_backend
 from cdpr_hil.ocp import Ocp, OcpSpec
 
 PLANTS = ("euler", "rk4")
@@ -105,8 +105,11 @@ def simulate(
     progress: Callable[[int, int], None] | None = None,
     solver_options: dict | None = None,
     ocp: Ocp | None = None,
+    observer: Callable[[int, float, np.ndarray, Command, np.ndarray], None] | None = None,
 ) -> ClosedLoopResult:
-    """Fly ``goal`` for ``duration_s`` with the NMPC of ``spec`` on the chosen plant."""
+    """Fly ``goal`` for ``duration_s`` with the NMPC of ``spec`` on the chosen plant.
+
+    ``observer(k, t_s, state, command, jerk_mps3)`` sees every step as it happens (telemetry)."""
     if plant not in PLANTS:
         raise ValueError(f"unknown plant {plant!r}: use one of {', '.join(PLANTS)}")
     ocp = ocp or Ocp(cfg, spec)
@@ -130,6 +133,8 @@ def simulate(
         jerks[k] = model.jerk(cfg, state[:3], state[3:], cmd.torque_nm, cmd.torque_rate_nmps)
         torques[k], rates[k] = cmd.torque_nm, cmd.torque_rate_nmps
         solve_s[k], iters[k], success[k], fallback[k] = cmd.solve_s, cmd.iterations, cmd.success, cmd.fallback
+        if observer is not None:
+            observer(k, k * h, state, cmd, jerks[k])
         state = plant_step(cfg, plant, state, cmd.torque_nm, h)
         torque = cmd.torque_nm
         states[k + 1] = state

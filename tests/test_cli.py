@@ -66,3 +66,22 @@ def test_module_entry_point_and_help() -> None:
         [sys.executable, "-m", "cdpr_hil", "--help"], capture_output=True, text=True, check=True
     ).stdout
     assert "paper" in out and "protocol" in out
+
+
+def test_sim_records_telemetry_for_every_step(tmp_path: Path) -> None:
+    from collections import defaultdict
+
+    from rerun.chunk import RrdReader
+
+    rrd, summary = tmp_path / "run.rrd", tmp_path / "summary.json"
+    argv = ["sim", "--variant", "no-jerk", "--horizon", "20", "--duration", "0.1"]
+    assert main([*argv, "--rrd", str(rrd), "--summary", str(summary)]) == 0
+    steps = json.loads(summary.read_text())["steps"]
+    rows: dict[str, int] = defaultdict(int)
+    for chunk in RrdReader(rrd).stream():
+        batch = chunk.to_record_batch()
+        if "cycle" in batch.schema.names:  # temporal rows only, not the static ones
+            rows[chunk.entity_path.lstrip("/")] += batch.num_rows
+    assert steps == 10
+    assert rows["world/payload"] == steps
+    assert all(rows[f"plots/torque/{i}"] == steps for i in range(1, 5))
