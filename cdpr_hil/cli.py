@@ -31,88 +31,90 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _cmd_sim(args: argparse.Namespace) -> int:
-    import json
-
-    from cdpr_hil.closed_loop import simulate
-    from cdpr_hil.config import load_rig
-    from cdpr_hil.goals import goal_from_name
+def _spec_for(args: argparse.Namespace, goal) -> object:
     from cdpr_hil.ocp import OcpSpec
 
-    cfg = load_rig(args.rig)
-    goal = goal_from_name(args.scenario, start_m=cfg.home.position_m)
-    variant = args.variant or ("analytic-jerk" if not goal.preview else "dynamic")
+    variant = args.variant or ("dynamic" if goal.preview else "analytic-jerk")
     if variant == "dynamic":
         spec = OcpSpec.dynamic("circle" if args.scenario == "circle" else "point-to-point")
     else:
         spec = OcpSpec.aerial(variant)
-    if args.horizon:
-        spec = spec.with_(horizon=args.horizon)
+    return spec.with_(horizon=args.horizon) if args.horizon else spec
 
-    import numpy as np
 
-    from cdpr_hil.telemetry import CycleRecord, open_sink
+def _fly(args: argparse.Namespace, local_rig: bool) -> int:
+    import json
 
-    def progress(k: int, total: int) -> None:
-        if k % max(1, total // 20) == 0 or k == total:
-            print(f"\r  {k}/{total} steps", end="", file=sys.stderr, flush=True)
+    from cdpr_hil.app import RunOptions, fly
+    from cdpr_hil.config import load_rig
+    from cdpr_hil.goals import goal_from_name
+    from cdpr_hil.rig_sim import BusOpenError
+    from cdpr_hil.rig_sim import faults as faults_cli
 
-    sink = open_sink(args.rrd, viewer=args.viewer, serve=args.serve, cfg=cfg, recording_name="cdpr-hil sim")
-    radius = cfg.rig.winch_radius_m
-    step_ms = spec.step_s * 1e3
-
-    def observe(k: int, t_s: float, state: np.ndarray, cmd, jerk: np.ndarray) -> None:
-        plan = None if cmd.plan is None else cmd.plan.states[:, :3]
-        solve_ms = cmd.solve_s * 1e3
-        sink.log_cycle(
-            CycleRecord(
-                cycle=k,
-                t_s=t_s,
-                position_m=state[:3],
-                velocity_mps=state[3:6],
-                goal_m=goal.position(t_s),
-                torque_nm=cmd.torque_nm,
-                tension_n=cmd.torque_nm / radius,
-                torque_rate_nmps=cmd.torque_rate_nmps,
-                jerk_mps3=jerk,
-                plan_positions_m=plan,
-                solve_ms=solve_ms,
-                cycle_slack_ms=step_ms - solve_ms,
-                fallback=cmd.fallback,
-            )
-        )
-        if cmd.fallback:
-            sink.log_event(t_s, "warn", f"solve failed ({cmd.status}): previous plan applied")
-
-    with sink:
-        sink.log_event(0.0, "info", f"sim start: {goal.name}, {spec.variant}, {args.solver}")
-        r = simulate(
-            cfg,
-            spec,
-            goal,
-            args.duration,
-            solver=args.solver,
-            plant=args.plant,
-            progress=progress,
-            observer=observe,
-        )
-        sink.log_event(args.duration, "info", "sim end")
-    print(file=sys.stderr)
-    s = r.summary
-    print(
-        f"{goal.name} with {spec.variant} ({s['solver']}, {s['plant']} plant): {s['steps']} steps, "
-        f"RMS error {s['rms_position_error_m']:.4f} m, max |jerk| {s['max_abs_jerk_mps3']:.1f} m/s³, "
-        f"torque {s['torque_nm']['min']:.3f}..{s['torque_nm']['max']:.3f} N·m, "
-        f"solve p50/p99 {s['solve_ms']['p50']:.1f}/{s['solve_ms']['p99']:.1f} ms, "
-        f"failures {s['solver_failures']}"
+    cfg = load_rig(args.rig)
+    goal = goal_from_name(args.scenario, start_m=cfg.home.position_m)
+    spec = _spec_for(args, goal)
+    opts = RunOptions(
+        solver=args.solver,
+        clock=args.clock,
+        interface=args.interface,
+        channel=args.channel,
+        local_rig=local_rig,
+        faults=faults_cli.from_args(args) if local_rig else faults_cli.FaultConfig(),
+        can_log=args.can_log,
+        rrd=args.rrd,
+        viewer=args.viewer,
+        serve=args.serve,
     )
+    where = (
+        "the virtual rig (in process)"
+        if local_rig and args.interface is None
+        else (f"{args.interface or 'the configured bus'} {args.channel or ''}".strip())
+    )
+    print(f"cdpr-hil: {goal.name} with {spec.variant} ({args.solver}) for {args.duration} s on {where}")
+    try:
+        s = fly(cfg, spec, goal, args.duration, opts, log=lambda m: print(m, file=sys.stderr))
+    except BusOpenError as exc:
+        print(f"cdpr-hil: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    lat, jit = s["feedback_latency_ms"], s["cycle_jitter_ms"]
+    print(
+        f"{s['final_state']} after {s['steps']} steps ({s['cycles']} cycles): "
+        f"RMS error {s['rms_position_error_m']:.4f} m, max |jerk| {s['max_abs_jerk_mps3']:.1f} m/s³, "
+        f"torque on the bus {s['torque_nm']['min']:.3f}..{s['torque_nm']['max']:.3f} N·m, "
+        f"solve p50/p99 {s['solve_ms']['p50']:.1f}/{s['solve_ms']['p99']:.1f} ms, "
+        f"fallbacks {s['solver_fallbacks']}, deadline misses {s['deadline_misses']}, "
+        f"latency p99 {lat['p99']:.2f} ms, jitter p99 {jit['p99']:.2f} ms, "
+        f"frames {s['frames']['sent']} sent / {s['frames']['received']} received / "
+        f"{s['frames']['rejected']} rejected"
+    )
+    for fault in s["faults"]:
+        print(f"  fault at {fault['t_s']:.3f} s: {fault['name']}: {fault['detail']}")
     if args.summary:
         args.summary.parent.mkdir(parents=True, exist_ok=True)
-        args.summary.write_text(json.dumps(s, indent=2) + "\n")
+        args.summary.write_text(json.dumps(s, indent=2, default=str) + "\n")
         print(f"wrote {args.summary}")
     if args.rrd:
         print(f"wrote {args.rrd} (open it with: cdpr-hil view {args.rrd})")
-    return EXIT_OK
+    return EXIT_FAULT if s["faults"] else EXIT_OK
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    return _fly(args, local_rig=not args.external_rig)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    if not args.yes:
+        if not sys.stdin.isatty():
+            print(
+                "cdpr-hil: error: refusing to arm the rig without --yes (no terminal to ask)", file=sys.stderr
+            )
+            return EXIT_USAGE
+        answer = input(f"Arm the winches on {args.interface} {args.channel} and fly? [y/N] ")
+        if answer.strip().lower() not in ("y", "yes"):
+            print("not armed")
+            return EXIT_OK
+    return _fly(args, local_rig=False)
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
@@ -149,21 +151,50 @@ def build_parser() -> argparse.ArgumentParser:
     from cdpr_hil.nmpc import BACKENDS
     from cdpr_hil.ocp import VARIANTS
 
-    p = sub.add_parser("sim", help="fly a scenario with the NMPC on the simulated rig")
+    def fly_arguments(p: argparse.ArgumentParser, interface: str | None, channel: str | None) -> None:
+        p.add_argument(
+            "--scenario", default="figure8", help="figure8, circle, point-to-point or a t,x,y,z CSV file"
+        )
+        p.add_argument("--variant", choices=VARIANTS, default=None, help="controller (default by scenario)")
+        p.add_argument("--solver", choices=list(BACKENDS), default="ipopt", help="solver backend")
+        p.add_argument("--duration", type=float, default=5.0, help="seconds of flight (default 5)")
+        p.add_argument("--horizon", type=int, default=None, help="override the horizon N")
+        p.add_argument("--interface", default=interface, help="python-can interface (default: %(default)s)")
+        p.add_argument("--channel", default=channel, help="python-can channel (default: %(default)s)")
+        p.add_argument("--summary", type=Path, default=None, help="write the run summary as JSON")
+        p.add_argument(
+            "--can-log", type=Path, default=None, help="log the controller's frames (.log/.asc/.blf)"
+        )
+        p.add_argument("--rrd", type=Path, default=None, help="record rerun telemetry to this .rrd file")
+        p.add_argument("--viewer", action="store_true", help="spawn the rerun viewer and stream to it")
+        p.add_argument("--serve", action="store_true", help="serve telemetry (gRPC + web viewer; prints URL)")
+        _add_rig(p)
+
+    p = sub.add_parser("sim", help="fly a scenario on the virtual rig, over a python-can bus")
+    fly_arguments(p, None, None)
     p.add_argument(
-        "--scenario", default="figure8", help="figure8, circle, point-to-point or a t,x,y,z CSV file"
+        "--clock", choices=["lockstep", "realtime"], default="lockstep", help="lockstep (default) or realtime"
     )
-    p.add_argument("--variant", choices=VARIANTS, default=None, help="controller (default by scenario)")
-    p.add_argument("--solver", choices=list(BACKENDS), default="ipopt", help="solver backend")
-    p.add_argument("--duration", type=float, default=5.0, help="simulated seconds (default 5)")
-    p.add_argument("--horizon", type=int, default=None, help="override the horizon N")
-    p.add_argument("--plant", choices=["euler", "rk4"], default="rk4", help="plant integrator")
-    p.add_argument("--summary", type=Path, default=None, help="write the run summary as JSON")
-    p.add_argument("--rrd", type=Path, default=None, help="record rerun telemetry to this .rrd file")
-    p.add_argument("--viewer", action="store_true", help="spawn the rerun viewer and stream to it")
-    p.add_argument("--serve", action="store_true", help="serve telemetry over gRPC + web viewer (prints URL)")
-    _add_rig(p)
+    p.add_argument(
+        "--external-rig",
+        action="store_true",
+        help="do not start a virtual rig: fly a `cdpr-hil rig-sim` running on --interface/--channel",
+    )
+    from cdpr_hil.rig_sim import faults as faults_cli
+
+    faults_cli.add_arguments(p)
     p.set_defaults(func=_cmd_sim)
+
+    p = sub.add_parser("run", help="fly the real rig (SocketCAN), with an arming confirmation")
+    fly_arguments(p, "socketcan", "can0")
+    p.add_argument("--yes", action="store_true", help="arm without asking (scripts)")
+    p.set_defaults(func=_cmd_run, clock="realtime")
+
+    p = sub.add_parser("rig-sim", help="run the virtual rig as its own process on a CAN bus")
+    from cdpr_hil import rig_sim
+
+    rig_sim.add_arguments(p)
+    p.set_defaults(func=rig_sim.run)
 
     p = sub.add_parser("view", help="open a recorded .rrd in the rerun viewer")
     p.add_argument("file", type=Path)

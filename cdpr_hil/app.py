@@ -1,0 +1,90 @@
+"""Assembling a run: the controller, the bus, the (virtual) rig and the telemetry, for ``sim`` and ``run``."""
+
+from __future__ import annotations
+
+import itertools
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+
+from cdpr_hil.config import RigConfig
+from cdpr_hil.goals import Goal
+from cdpr_hil.hardware import CanWinches
+from cdpr_hil.loop import HilLoop, LoopConfig, install_signal_handlers
+from cdpr_hil.nmpc import NmpcController, make_backend
+from cdpr_hil.ocp import Ocp, OcpSpec
+from cdpr_hil.rig_sim import FaultConfig, VirtualRig, open_bus
+from cdpr_hil.telemetry import open_sink
+
+_channels = itertools.count()
+
+
+@dataclass
+class RunOptions:
+    solver: str = "ipopt"
+    clock: str = "lockstep"
+    interface: str | None = None  # None: an in-process virtual bus with the virtual rig on it
+    channel: str | None = None
+    local_rig: bool = True
+    faults: FaultConfig = field(default_factory=FaultConfig)
+    can_log: Path | None = None
+    rig_log: Path | None = None
+    rrd: Path | None = None
+    viewer: bool = False
+    serve: bool = False
+    loop: LoopConfig | None = None
+    solver_options: dict = field(default_factory=dict)
+    signals: bool = True
+
+
+def fly(cfg: RigConfig, spec: OcpSpec, goal: Goal, duration_s: float, opts: RunOptions, log=print) -> dict:
+    """Home, arm, fly ``goal`` for ``duration_s`` and stop; returns the run summary."""
+    ocp = Ocp(cfg, spec)
+    controller = NmpcController(ocp, make_backend(opts.solver, ocp, **opts.solver_options), goal)
+    buses: list[can.BusABC] = []
+    rig = None
+    sink = None
+    winches = None
+    try:
+        if opts.interface is None:
+            # python-can's virtual bus delivers a frame to every other instance on the same channel.
+            channel = opts.channel or f"cdpr-hil-{os.getpid()}-{next(_channels)}"
+            ctl_bus = can.Bus(interface="virtual", channel=channel)
+            buses.append(ctl_bus)
+        else:
+            ctl_bus = open_bus(opts.interface, opts.channel)
+            buses.append(ctl_bus)
+            channel = opts.channel
+        if opts.local_rig:
+            rig_bus = can.Bus(interface="virtual", channel=channel) if opts.interface is None else None
+            if rig_bus is None:
+                rig_bus = open_bus(opts.interface, opts.channel)
+            buses.append(rig_bus)
+            rig = VirtualRig(
+                cfg, rig_bus, clock=opts.clock, period_s=spec.step_s, faults=opts.faults, can_log=opts.rig_log
+            ).start()
+        sink = open_sink(opts.rrd, viewer=opts.viewer, serve=opts.serve, cfg=cfg, recording_name="cdpr-hil")
+        winches = CanWinches(cfg, ctl_bus, can_log=opts.can_log)
+        loop = HilLoop(
+            cfg, winches, controller, loop=opts.loop or LoopConfig(clock=opts.clock), telemetry=sink, log=log
+        )
+        if opts.signals:
+            install_signal_handlers(loop)
+        summary = loop.run(duration_s)
+    finally:
+        # Everything is closed on every exit path, so the CAN log and the .rrd are complete.
+        if sink is not None:
+            sink.close()
+        if winches is not None:
+            winches.close()
+        if rig is not None:
+            rig.stop()
+        for bus in buses:
+            bus.shutdown()
+    if rig is not None:
+        rs = rig.summary()
+        summary["rig"] = {k: rs[k] for k in ("frames", "watchdog_trips", "faults", "winches") if k in rs}
+    summary["goal"] = goal.name
+    return summary

@@ -1,0 +1,183 @@
+"""The winches behind one narrow interface: ``read`` (SYNC → encoder feedback), ``write`` (torques), NMT.
+
+:class:`CanWinches` is that interface over any python-can bus — ``can0`` on the rig, or the virtual rig on a
+``virtual``/``udp_multicast``/``vcan`` bus — so the control loop never knows which it talks to.
+
+``write`` is the only way a torque reaches the bus, and it clamps every command to the configured torque
+box and to the rate limit around the torque it last sent, whatever its caller computed: no code path can
+skip the limits.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+import firmware_protocol as fp
+from cdpr_hil.config import RigConfig
+
+
+@dataclass
+class Feedback:
+    """One cycle's encoder readings; ``missing`` nodes did not answer this SYNC in time."""
+
+    sync_count: int
+    position_counts: dict[int, int] = field(default_factory=dict)
+    velocity_counts_per_s: dict[int, float] = field(default_factory=dict)
+    missing: tuple[int, ...] = ()
+    last_frame_s: float = float("nan")  # monotonic time the last feedback frame arrived
+
+
+@dataclass
+class WinchHealth:
+    state: fp.DriveState | None = None
+    errors: int = 0
+    last_status_s: float = float("nan")
+    measured_torque_nm: float = float("nan")
+
+
+class CanWinches:
+    """The rig's winches on a python-can bus, speaking ``firmware_protocol``.
+
+    Frame outcomes are counted in ``frames``: ``sent``, ``received``, ``rejected`` (by reason in
+    ``rejected_by_reason``), ``stale`` (feedback for another SYNC), ``foreign`` (ids that are not ours).
+    """
+
+    def __init__(self, cfg: RigConfig, bus: can.BusABC, can_log: str | Path | None = None) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.nodes = tuple(range(1, cfg.rig.n_winches + 1))
+        if len(self.nodes) > fp.MAX_NODES:
+            raise ValueError(
+                f"the protocol has ids for {fp.MAX_NODES} winches, the rig has {len(self.nodes)}"
+            )
+        self._tx = fp.CounterTx()
+        # Up to 3 lost frames between two accepted ones are tolerated: a loss already shows as missing
+        # feedback; the counter is there to catch a repeated (stuck or replayed) frame.
+        self._rx = fp.Receiver(max_delta=4)
+        self._sync_count = 0
+        self._our_ids = {
+            fp.frame_id(kind, node)
+            for node in self.nodes
+            for kind in (fp.FrameKind.ENCODER_FEEDBACK, fp.FrameKind.STATUS, fp.FrameKind.EMERGENCY)
+        }
+        self.health = {node: WinchHealth() for node in self.nodes}
+        self.emergencies: list[fp.Emergency] = []
+        self.frames: collections.Counter[str] = collections.Counter()
+        self.rejected_by_reason: collections.Counter[str] = collections.Counter()
+        self.last_sent_nm = np.full(len(self.nodes), np.nan)
+        self.max_sent_nm = -np.inf
+        self.min_sent_nm = np.inf
+        self._logger = can.Logger(str(can_log)) if can_log is not None else None
+
+    # ------------------------------------------------------------------------------------------- sending
+
+    def _send(self, msg: object) -> None:
+        frame = fp.encode(self._tx.stamp(msg))  # type: ignore[arg-type]
+        frame.timestamp = time.time()
+        frame.is_rx = False  # so the CAN log marks it as transmitted
+        self.bus.send(frame)
+        self.frames["sent"] += 1
+        if self._logger is not None:
+            self._logger.on_message_received(frame)
+
+    def nmt(self, command: fp.NmtCode, node: int = 0) -> None:
+        self._send(fp.NmtCommand(command=command, target_node=node))
+
+    def write(self, torque_nm: np.ndarray, step_s: float) -> np.ndarray:
+        """Send one torque command per winch, clamped to the limits; returns what was sent (N·m)."""
+        lim = self.cfg.limits
+        t = np.asarray(torque_nm, dtype=float)
+        prev = self.last_sent_nm
+        # Non-finite requests keep the last torque; with none sent yet, the lowest allowed torque.
+        fallback = np.where(np.isfinite(prev), prev, lim.torque_min_nm)
+        t = np.where(np.isfinite(t), t, fallback)
+        if np.all(np.isfinite(prev)):
+            step = lim.torque_rate_max_nmps * step_s
+            t = np.clip(t, prev - step, prev + step)
+        t = np.clip(t, lim.torque_min_nm, lim.torque_max_nm)
+        for node, value in zip(self.nodes, t, strict=True):
+            self._send(fp.TorqueCommand(node=node, torque_nm=float(value)))
+        self.last_sent_nm = t
+        self.max_sent_nm = max(self.max_sent_nm, float(t.max()))
+        self.min_sent_nm = min(self.min_sent_nm, float(t.min()))
+        return t
+
+    # ----------------------------------------------------------------------------------------- receiving
+
+    def _handle(self, frame: can.Message, want_sync: int | None, fb: Feedback | None) -> None:
+        if frame.is_error_frame or frame.is_remote_frame:
+            self.frames["foreign"] += 1
+            return
+        if frame.arbitration_id not in self._our_ids:
+            # Our own transmissions echoed by some interfaces, and other devices' traffic.
+            self.frames["foreign"] += 1
+            return
+        if self._logger is not None:
+            self._logger.on_message_received(frame)
+        self.frames["received"] += 1
+        try:
+            msg = self._rx.receive(frame)
+        except fp.ProtocolError as exc:
+            self.frames["rejected"] += 1
+            self.rejected_by_reason[str(exc.reason)] += 1
+            return
+        now = time.monotonic()
+        if isinstance(msg, fp.EncoderFeedback):
+            if fb is None or msg.sync_count != want_sync:
+                self.frames["stale"] += 1
+                return
+            fb.position_counts[msg.node] = msg.position_counts
+            fb.velocity_counts_per_s[msg.node] = msg.velocity_counts_per_s
+            fb.last_frame_s = now
+        elif isinstance(msg, fp.Status):
+            h = self.health[msg.node]
+            if msg.state == fp.DriveState.BOOT:
+                # A restarted winch starts its counters again.
+                for kind in (fp.FrameKind.ENCODER_FEEDBACK, fp.FrameKind.STATUS, fp.FrameKind.EMERGENCY):
+                    self._rx.counters.reset(fp.frame_id(kind, msg.node))
+            h.state, h.errors, h.last_status_s = msg.state, int(msg.errors), now
+            h.measured_torque_nm = msg.torque_nm
+        elif isinstance(msg, fp.Emergency):
+            self.emergencies.append(msg)
+
+    def read(self, timeout_s: float) -> Feedback:
+        """Send SYNC and collect every winch's feedback for it, until all answered or ``timeout_s``."""
+        count = self._sync_count
+        self._sync_count = (count + 1) % 256
+        self._send(fp.Sync(count=count))
+        fb = Feedback(sync_count=count)
+        deadline = time.monotonic() + timeout_s
+        while len(fb.position_counts) < len(self.nodes):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            frame = self.bus.recv(timeout=remaining)
+            if frame is None:
+                break
+            self._handle(frame, count, fb)
+        fb.missing = tuple(n for n in self.nodes if n not in fb.position_counts)
+        return fb
+
+    def poll(self, timeout_s: float = 0.0) -> None:
+        """Process frames waiting on the bus (heartbeats, EMCY) without a SYNC."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            frame = self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+            if frame is None:
+                return
+            self._handle(frame, None, None)
+
+    def states(self) -> dict[int, fp.DriveState | None]:
+        return {node: h.state for node, h in self.health.items()}
+
+    def close(self) -> None:
+        """Close the CAN log (the bus belongs to the caller); safe to call twice."""
+        if self._logger is not None:
+            self._logger.stop()
+            self._logger = None

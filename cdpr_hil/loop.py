@@ -1,0 +1,531 @@
+"""The HIL control loop: read → estimate → plan → actuate → write, one cycle every h.
+
+1. **read**: SYNC, then every winch's encoder feedback for that SYNC (a deadline inside the cycle; late,
+   missing, stale-counter and bad frames are counted, a missing winch is carried on its last reading
+   for at most ``max_missing_cycles``);
+2. **estimate**: counts → cable lengths → forward kinematics (pose, residual check) and velocity from the
+   encoder rates by the pseudo-inverse;
+3. **plan**: the warm-started NMPC; a failed or over-budget solve applies the previous plan's next input;
+4. **actuate**: planned torques plus the winch model's compensation (drum inertia, viscous and Coulomb
+   friction), clamped in :meth:`CanWinches.write` to the torque and rate limits;
+5. **write**: the torque frames; telemetry is queued, never waited for.
+
+Controller states (ros2_control-like lifecycle, transitions named and checked)::
+
+    IDLE → HOMING → ARMED → RUNNING → STOPPING → IDLE,    FAULT from anywhere (then STOPPING → IDLE)
+
+Arming needs every winch answering, a consistent forward-kinematics pose within ``home_tolerance_m`` of
+the home pose (encoders read zero counts at home), and every winch confirming ARMED. The stop path does
+not use the optimiser: it holds the payload with the static tension distribution at the estimated pose,
+ramps the torques there within the rate limit, then disarms (the winches brake).
+"""
+
+from __future__ import annotations
+
+import enum
+import gc
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import firmware_protocol as fp
+from cdpr_hil import kinematics as kin
+from cdpr_hil import model
+from cdpr_hil.closed_loop import percentiles_ms
+from cdpr_hil.config import RigConfig
+from cdpr_hil.hardware import CanWinches, Feedback
+from cdpr_hil.nmpc import NmpcController
+from cdpr_hil.telemetry import CycleRecord, NullSink
+
+
+class State(enum.Enum):
+    IDLE = "IDLE"
+    HOMING = "HOMING"
+    ARMED = "ARMED"
+    RUNNING = "RUNNING"
+    STOPPING = "STOPPING"
+    FAULT = "FAULT"
+
+
+_TRANSITIONS = {
+    State.IDLE: {State.HOMING},
+    State.HOMING: {State.ARMED, State.FAULT},
+    State.ARMED: {State.RUNNING, State.STOPPING, State.FAULT},
+    State.RUNNING: {State.STOPPING, State.FAULT},
+    State.STOPPING: {State.IDLE, State.FAULT},
+    State.FAULT: {State.STOPPING, State.IDLE},
+}
+
+
+class LoopFault(RuntimeError):
+    """A condition that ends the run through the safe stop path; ``name`` is machine-readable."""
+
+    def __init__(self, name: str, detail: str) -> None:
+        self.name = name
+        self.detail = detail
+        super().__init__(f"{name}: {detail}")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    clock: str = "lockstep"  # or "realtime"
+    feedback_timeout_s: float | None = None  # None: 1 s in lockstep, 40 % of the period in realtime
+    max_missing_cycles: int = 3
+    max_consecutive_fallbacks: int = 20
+    fk_residual_factor: float = 50.0  # × the quantisation bound
+    home_tolerance_m: float = 0.005
+    pose_margin_m: float = 0.05  # beyond the height limits (and the winches' footprint) is a fault
+    arm_timeout_s: float = 0.5
+    check_cycles: int = 5  # consistent readings at home before arming
+    ramp_hold_cycles: int = 5
+    solve_budget_fraction: float = 0.8  # realtime only: a slower solve is treated as a failure
+    busy_wait_s: float = 0.0005
+    realtime_priority: bool = True
+
+
+@dataclass
+class CycleLog:
+    """What the summary and the tests need of every RUNNING cycle."""
+
+    times_s: list[float] = field(default_factory=list)
+    states: list[np.ndarray] = field(default_factory=list)  # estimated [x, v]
+    goals: list[np.ndarray] = field(default_factory=list)
+    torques: list[np.ndarray] = field(default_factory=list)
+    rates: list[np.ndarray] = field(default_factory=list)
+    jerks: list[np.ndarray] = field(default_factory=list)
+    solve_s: list[float] = field(default_factory=list)
+    success: list[bool] = field(default_factory=list)
+    fallback: list[bool] = field(default_factory=list)
+    iterations: list[int] = field(default_factory=list)
+    latency_s: list[float] = field(default_factory=list)
+    period_s: list[float] = field(default_factory=list)
+
+
+def enable_realtime() -> list[str]:
+    """SCHED_FIFO, mlockall and CPU affinity where permitted; returns what could not be done."""
+    notes = []
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    except (AttributeError, PermissionError, OSError) as exc:
+        notes.append(f"SCHED_FIFO not available ({exc})")
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(3) != 0:  # MCL_CURRENT | MCL_FUTURE
+            notes.append(f"mlockall failed (errno {ctypes.get_errno()})")
+    except OSError as exc:
+        notes.append(f"mlockall not available ({exc})")
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) > 1:
+            os.sched_setaffinity(0, {cpus[-1]})
+    except (AttributeError, OSError) as exc:
+        notes.append(f"CPU affinity not set ({exc})")
+    return notes
+
+
+class Estimator:
+    """Encoder counts → pose and velocity, with the consistency checks the loop's faults need."""
+
+    def __init__(self, cfg: RigConfig, residual_factor: float) -> None:
+        self.cfg = cfg
+        self.encoder = kin.EncoderMap.homed(cfg)  # the firmware's encoders read zero at home
+        self.bound_m = residual_factor * kin.quantisation_residual_bound_m(cfg)
+        self.position = np.asarray(cfg.home.position_m, dtype=float)
+        self._counts = np.zeros(cfg.rig.n_winches, dtype=np.int64)
+        self._rates = np.zeros(cfg.rig.n_winches)
+        self.missing_cycles = np.zeros(cfg.rig.n_winches, dtype=int)
+        self.last_fk: kin.FkResult | None = None
+
+    def update(self, fb: Feedback, nodes: tuple[int, ...], step_s: float) -> tuple[np.ndarray, kin.FkResult]:
+        for i, node in enumerate(nodes):
+            if node in fb.position_counts:
+                self._counts[i] = fb.position_counts[node]
+                self._rates[i] = fb.velocity_counts_per_s[node]
+                self.missing_cycles[i] = 0
+            else:
+                # Carried on its last reading, moved on by its last rate, for a few cycles at most.
+                self.missing_cycles[i] += 1
+                self._counts[i] += int(round(self._rates[i] * step_s))
+        w = self.cfg.rig.winches_array
+        lengths = self.encoder.lengths_m(self._counts)
+        fk = kin.forward_kinematics(w, lengths, self.position, residual_bound_m=self.bound_m)
+        self.last_fk = fk
+        if fk.converged and np.all(np.isfinite(fk.position_m)):
+            self.position = fk.position_m
+        velocity = kin.velocity_from_rates(w, self.position, self.encoder.rates_mps(self._rates))
+        return np.concatenate([self.position, velocity]), fk
+
+
+def winch_compensation_nm(
+    cfg: RigConfig, state: np.ndarray, torque_nm: np.ndarray, cable_rates_mps: np.ndarray
+) -> np.ndarray:
+    """Motor torque to add so the cables carry the planned tension despite drum inertia and friction.
+
+    The virtual rig's drum law (``plant.py``) is ``t = τ/r + j ℓ̈ + (b/r²) ℓ̇ + (c/r) sgn ℓ̇`` with
+    j = J/r²; for the tension the NMPC planned, ``τ/r`` must give up what inertia and friction add.
+    ℓ̈ is the cable acceleration the planned torque produces (κ − û·ẍ)."""
+    wd = cfg.winch
+    if wd.inertia_kgm2 == 0.0 and wd.viscous_nms == 0.0 and wd.coulomb_nm == 0.0:
+        return np.zeros_like(torque_nm)
+    r = cfg.rig.winch_radius_m
+    x, v = state[:3], state[3:6]
+    d = cfg.rig.winches_array - x
+    length = np.linalg.norm(d, axis=1)
+    u = d / length[:, None]
+    accel = model.acceleration(cfg, x, torque_nm)
+    kappa = (v @ v - (u @ v) ** 2) / length
+    cable_accel = kappa - u @ accel
+    return (
+        -(wd.inertia_kgm2 / r) * cable_accel
+        - (wd.viscous_nms / r) * cable_rates_mps
+        - wd.coulomb_nm * np.tanh(cable_rates_mps / 0.005)
+    )
+
+
+class HilLoop:
+    """The controller flying the rig over ``winches``; ``run(duration_s)`` does the whole lifecycle."""
+
+    def __init__(
+        self,
+        cfg: RigConfig,
+        winches: CanWinches,
+        controller: NmpcController,
+        loop: LoopConfig | None = None,
+        telemetry: object | None = None,
+        log=print,
+    ) -> None:
+        self.cfg = cfg
+        self.winches = winches
+        self.controller = controller
+        self.lc = loop or LoopConfig()
+        self.sink = telemetry or NullSink()
+        self.log = log
+        self.h = controller.ocp.step_s
+        self.state = State.IDLE
+        self.faults: list[dict] = []
+        self.events: list[dict] = []
+        self.cycles = 0
+        self.deadline_misses = 0
+        self.overruns = 0
+        self.cycle_log = CycleLog()
+        self.estimator = Estimator(cfg, self.lc.fk_residual_factor)
+        self.torque = model.static_tension_distribution(cfg, np.asarray(cfg.home.position_m)).torque_nm
+        self._stop_requested: str | None = None
+        self._t_start = time.monotonic()
+        self._next_deadline = 0.0
+        self._timeout = self.lc.feedback_timeout_s or (1.0 if self.lc.clock == "lockstep" else 0.4 * self.h)
+        self.notes: list[str] = []
+
+    # ------------------------------------------------------------------------------------------ helpers
+
+    def _t(self) -> float:
+        return self.cycles * self.h
+
+    def _go(self, to: State, why: str) -> None:
+        if to not in _TRANSITIONS[self.state]:
+            raise RuntimeError(f"illegal controller transition {self.state.value} → {to.value} ({why})")
+        self.events.append({"t_s": self._t(), "from": self.state.value, "to": to.value, "why": why})
+        self.sink.log_event(
+            self._t(), "error" if to == State.FAULT else "info", f"{self.state.value} → {to.value}: {why}"
+        )
+        self.state = to
+
+    def _fault(self, fault: LoopFault) -> None:
+        self.faults.append({"t_s": self._t(), "name": fault.name, "detail": fault.detail})
+        self.log(f"cdpr-hil: FAULT {fault.name}: {fault.detail}")
+        if self.state not in (State.FAULT, State.IDLE):
+            self._go(State.FAULT, fault.name)
+
+    def request_stop(self, why: str) -> None:
+        """Ask the loop to take the stop path at the next cycle (Ctrl-C, SIGTERM)."""
+        self._stop_requested = why
+
+    def _wait_for_cycle(self) -> None:
+        if self.lc.clock == "lockstep":
+            return
+        now = time.monotonic()
+        if self._next_deadline == 0.0:
+            self._next_deadline = now
+        late = now - self._next_deadline
+        if late > self.h:
+            self.deadline_misses += 1
+            # Skip the cycles that are already gone rather than firing them back to back.
+            self._next_deadline += self.h * math.floor(late / self.h)
+        remaining = self._next_deadline - time.monotonic()
+        if remaining > self.lc.busy_wait_s:
+            time.sleep(remaining - self.lc.busy_wait_s)
+        while time.monotonic() < self._next_deadline:
+            pass
+        self._next_deadline += self.h
+
+    def _read_estimate(self) -> tuple[np.ndarray, Feedback]:
+        fb = self.winches.read(self._timeout)
+        state, fk = self.estimator.update(fb, self.winches.nodes, self.h)
+        silent = [n for n, m in zip(self.winches.nodes, self.estimator.missing_cycles, strict=True) if m > 0]
+        if any(self.estimator.missing_cycles > self.lc.max_missing_cycles):
+            raise LoopFault(
+                "winch_silent",
+                f"no feedback from winch(es) {silent} for > {self.lc.max_missing_cycles} cycles",
+            )
+        if not fk.converged or not np.all(np.isfinite(state)):
+            raise LoopFault(
+                "estimate_invalid", f"forward kinematics did not converge ({fk.iterations} iterations)"
+            )
+        if not fk.consistent:
+            raise LoopFault(
+                "fk_residual",
+                f"cable lengths are inconsistent: RMS residual {fk.rms_residual_m * 1e3:.3f} mm > "
+                f"{self.estimator.bound_m * 1e3:.3f} mm (slipped cable or bad encoder; residuals "
+                f"{np.round(fk.residual_m * 1e3, 3).tolist()} mm)",
+            )
+        lim = self.cfg.limits
+        m = self.lc.pose_margin_m
+        w = self.cfg.rig.winches_array
+        x = state[:3]
+        if (
+            not (lim.z_min_m - m <= x[2] <= lim.z_max_m + m)
+            or np.any(x[:2] < w[:, :2].min(0) - 4.0)
+            or np.any(x[:2] > w[:, :2].max(0) + 4.0)
+        ):
+            raise LoopFault(
+                "pose_out_of_bounds", f"estimated pose {np.round(x, 4).tolist()} m is out of bounds"
+            )
+        for node, h in self.winches.health.items():
+            if h.state in (fp.DriveState.FAULT, fp.DriveState.ESTOP) and self.state in (
+                State.ARMED,
+                State.RUNNING,
+            ):
+                raise LoopFault(
+                    "winch_fault", f"winch {node} reports {h.state.name} (errors 0x{h.errors:04x})"
+                )
+        return state, fb
+
+    def _write(self, torque_nm: np.ndarray, state: np.ndarray) -> np.ndarray:
+        rates = kin.cable_rates(self.cfg.rig.winches_array, state[:3], state[3:6])
+        sent = self.winches.write(
+            torque_nm + winch_compensation_nm(self.cfg, state, torque_nm, rates), self.h
+        )
+        self.torque = np.clip(torque_nm, self.cfg.limits.torque_min_nm, self.cfg.limits.torque_max_nm)
+        return sent
+
+    # ---------------------------------------------------------------------------------------- lifecycle
+
+    def _home_and_arm(self) -> None:
+        self._go(State.HOMING, "start")
+        home = np.asarray(self.cfg.home.position_m)
+        # Several consistent readings at home before anything is armed (a reading can be one SYNC late).
+        for _ in range(self.lc.check_cycles):
+            self.cycles += 1
+            self._wait_for_cycle()
+            state, _ = self._read_estimate()
+            err = float(np.linalg.norm(state[:3] - home))
+            if err > self.lc.home_tolerance_m:
+                raise LoopFault(
+                    "not_at_home", f"the payload is {err * 1e3:.1f} mm from the home pose; refusing to arm"
+                )
+        self.estimator.position = state[:3]
+        # ARM, then this cycle's hold torques: the winches apply commands only once armed, and the
+        # watchdog starts at the ARM.
+        self.winches.nmt(fp.NmtCode.ARM)
+        self._write(self.torque, state)
+        deadline = self._t() + self.lc.arm_timeout_s
+        while True:
+            self.cycles += 1
+            self._wait_for_cycle()
+            state, _ = self._read_estimate()
+            self._write(self.torque, state)
+            if all(s == fp.DriveState.ARMED for s in self.winches.states().values()):
+                break
+            if self._t() > deadline:
+                not_armed = {n: (s.name if s else "silent") for n, s in self.winches.states().items()}
+                raise LoopFault(
+                    "arm_refused",
+                    f"winches did not confirm ARMED within {self.lc.arm_timeout_s} s: {not_armed}",
+                )
+        self._go(State.ARMED, "every winch confirmed ARMED")
+
+    def _running(self, duration_s: float) -> None:
+        self._go(State.RUNNING, "armed")
+        c = self.controller
+        steps = int(round(duration_s / self.h))
+        consecutive = 0
+        for k in range(steps):
+            if self._stop_requested:
+                raise LoopFault("stop_requested", self._stop_requested)
+            self.cycles += 1
+            t_cycle = time.monotonic()
+            self._wait_for_cycle()
+            state, fb = self._read_estimate()
+            t_s = k * self.h
+            torque_prev = self.torque
+            cmd = c.step(t_s, state, torque_prev)
+            fallback = cmd.fallback
+            if self.lc.clock == "realtime" and cmd.solve_s > self.lc.solve_budget_fraction * self.h:
+                self.overruns += 1
+            consecutive = consecutive + 1 if fallback else 0
+            sent = self._write(cmd.torque_nm, state)
+            latency = time.monotonic() - fb.last_frame_s if math.isfinite(fb.last_frame_s) else float("nan")
+            jerk = model.jerk(self.cfg, state[:3], state[3:], cmd.torque_nm, cmd.torque_rate_nmps)
+            lg = self.cycle_log
+            lg.times_s.append(t_s)
+            lg.states.append(state)
+            lg.goals.append(self.controller.goal.position(t_s))
+            lg.torques.append(cmd.torque_nm)
+            lg.rates.append(cmd.torque_rate_nmps)
+            lg.jerks.append(jerk)
+            lg.solve_s.append(cmd.solve_s)
+            lg.success.append(cmd.success)
+            lg.fallback.append(fallback)
+            lg.iterations.append(cmd.iterations)
+            lg.latency_s.append(latency)
+            lg.period_s.append(t_cycle)
+            self.sink.log_cycle(
+                CycleRecord(
+                    cycle=self.cycles,
+                    t_s=t_s,
+                    position_m=state[:3],
+                    velocity_mps=state[3:6],
+                    goal_m=lg.goals[-1],
+                    torque_nm=sent,
+                    tension_n=cmd.torque_nm / self.cfg.rig.winch_radius_m,
+                    torque_rate_nmps=cmd.torque_rate_nmps,
+                    jerk_mps3=jerk,
+                    plan_positions_m=None if cmd.plan is None else cmd.plan.states[:, :3],
+                    solve_ms=cmd.solve_s * 1e3,
+                    cycle_slack_ms=(self.h - (time.monotonic() - t_cycle)) * 1e3,
+                    feedback_latency_ms=latency * 1e3,
+                    frames_rejected=self.winches.frames["rejected"],
+                    fallback=fallback,
+                )
+            )
+            if fallback:
+                self.sink.log_event(t_s, "warn", f"solve failed ({cmd.status}): previous plan applied")
+            if consecutive > self.lc.max_consecutive_fallbacks:
+                raise LoopFault("solver_fallbacks", f"{consecutive} solver fallbacks in a row")
+
+    def _stop(self) -> None:
+        """The safe path: hold with the static distribution, ramp there within the rate limit, disarm."""
+        if self.state != State.FAULT:
+            self._go(State.STOPPING, "run complete" if not self._stop_requested else self._stop_requested)
+        else:
+            self._go(State.STOPPING, "fault")
+        pos = self.estimator.position
+        hold = model.static_tension_distribution(self.cfg, pos).torque_nm
+        step = self.cfg.limits.torque_rate_max_nmps * self.h
+        cycles = int(np.ceil(np.max(np.abs(hold - self.torque)) / step)) + self.lc.ramp_hold_cycles
+        for _ in range(min(cycles, int(5.0 / self.h))):
+            self.cycles += 1
+            self._wait_for_cycle()
+            try:
+                self.winches.read(self._timeout)
+            except Exception as exc:  # noqa: BLE001 - the stop path must finish whatever the bus does
+                self.log(f"cdpr-hil: read failed while stopping: {exc}")
+            target = self.torque + np.clip(hold - self.torque, -step, step)
+            try:
+                self.winches.write(target, self.h)
+            except Exception as exc:  # noqa: BLE001
+                self.log(f"cdpr-hil: write failed while stopping: {exc}")
+            self.torque = target
+        try:
+            self.winches.nmt(fp.NmtCode.DISARM)
+            self.winches.read(self._timeout)  # one more cycle so the disarm is processed (lockstep)
+        except Exception as exc:  # noqa: BLE001
+            self.log(f"cdpr-hil: disarm failed: {exc}")
+        self._go(State.IDLE, "disarmed")
+
+    def run(self, duration_s: float) -> dict:
+        """Home, arm, fly ``duration_s``, stop; every exit path goes through the safe stop."""
+        if self.lc.clock == "realtime" and self.lc.realtime_priority:
+            self.notes = enable_realtime()
+            for note in self.notes:
+                self.log(f"cdpr-hil: note: {note}")
+        gc_was_enabled = gc.isenabled()
+        gc.collect()
+        gc.freeze()  # what exists now is never scanned again; the loop itself allocates little
+        gc.disable()
+        try:
+            try:
+                self._home_and_arm()
+                self._running(duration_s)
+            except LoopFault as fault:
+                self._fault(fault)
+            except KeyboardInterrupt:
+                self._fault(LoopFault("stop_requested", "interrupted"))
+            except Exception as exc:  # noqa: BLE001 - an internal error still takes the safe stop path
+                self._fault(LoopFault("internal_error", f"{type(exc).__name__}: {exc}"))
+            if self.state != State.IDLE:
+                self._stop()
+        finally:
+            if gc_was_enabled:
+                gc.enable()
+            gc.unfreeze()
+        return self.summary()
+
+    # ------------------------------------------------------------------------------------------- results
+
+    def summary(self) -> dict:
+        lg = self.cycle_log
+        lim = self.cfg.limits
+        n = len(lg.torques)
+        states = np.array(lg.states) if n else np.zeros((0, 6))
+        goals = np.array(lg.goals) if n else np.zeros((0, 3))
+        rates = np.array(lg.rates) if n else np.zeros((0, self.cfg.rig.n_winches))
+        jerks = np.array(lg.jerks) if n else np.zeros((0, 3))
+        tracked = np.asarray(self.controller.ocp.spec.weights.alpha) > 0
+        # As closed_loop: the state each command produced (samples 1..) against the goal at that time.
+        err = (states[1:, :3] - goals[1:])[:, tracked] if n > 1 else np.zeros((0, 1))
+        periods = np.diff(np.array(lg.period_s)) if n > 1 else np.zeros(0)
+        jitter = np.abs(periods - self.h)
+        latency = np.array([v for v in lg.latency_s if math.isfinite(v)])
+        ok = n > 1
+        return {
+            "variant": self.controller.ocp.spec.variant,
+            "solver": self.controller.backend.name,
+            "clock": self.lc.clock,
+            "steps": n,
+            "cycles": self.cycles,
+            "rms_position_error_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))) if ok else float("nan"),
+            "max_abs_jerk_mps3": float(np.max(np.abs(jerks))) if ok else float("nan"),
+            "torque_nm": {
+                "min": float(self.winches.min_sent_nm),
+                "max": float(self.winches.max_sent_nm),
+                "limits": [lim.torque_min_nm, lim.torque_max_nm],
+            },
+            "max_abs_torque_rate_nmps": float(np.max(np.abs(rates))) if ok else 0.0,
+            "z_m": {"min": float(states[:, 2].min()), "max": float(states[:, 2].max())} if ok else {},
+            "solve_ms": percentiles_ms(np.array(lg.solve_s)),
+            "solver_failures": int(np.sum(~np.array(lg.success, dtype=bool))) if ok else 0,
+            "solver_fallbacks": int(np.sum(np.array(lg.fallback, dtype=bool))) if ok else 0,
+            "solve_overruns": self.overruns,
+            "deadline_misses": self.deadline_misses,
+            "cycle_jitter_ms": percentiles_ms(jitter),
+            "feedback_latency_ms": percentiles_ms(latency),
+            "frames": {
+                "sent": self.winches.frames["sent"],
+                "received": self.winches.frames["received"],
+                "rejected": self.winches.frames["rejected"],
+                "stale": self.winches.frames["stale"],
+                "foreign": self.winches.frames["foreign"],
+                "rejected_by_reason": dict(self.winches.rejected_by_reason),
+            },
+            "faults": self.faults,
+            "transitions": self.events,
+            "final_state": self.state.value,
+            "realtime_notes": self.notes,
+        }
+
+
+def install_signal_handlers(loop: HilLoop) -> None:
+    """SIGTERM (and SIGINT) take the stop path at the next cycle instead of killing the loop mid-frame."""
+
+    def handler(signum: int, _frame: object) -> None:
+        loop.request_stop(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)

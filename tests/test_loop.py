@@ -1,0 +1,114 @@
+"""The HIL loop end to end over a python-can virtual bus, against the virtual rig in lockstep."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+import firmware_protocol as fp
+from cdpr_hil.app import RunOptions, fly
+from cdpr_hil.closed_loop import simulate
+from cdpr_hil.config import RigConfig
+from cdpr_hil.goals import FigureEight
+from cdpr_hil.ocp import OcpSpec
+from cdpr_hil.rig_sim import EncoderJump, FaultConfig, SilentNode, Slip
+
+FAST = OcpSpec.aerial("no-jerk", horizon=30)
+
+
+def torque_frames(log: Path) -> list[tuple[float, int, float]]:
+    """(time, node, torque_nm) of every TorqueCmd in a CAN log, decoded with the protocol."""
+    out = []
+    for frame in can.LogReader(str(log)):
+        if 0x201 <= frame.arbitration_id <= 0x208:
+            msg = fp.decode(frame)
+            out.append((frame.timestamp, msg.node, msg.torque_nm))
+    return out
+
+
+def assert_bus_torques_within_limits(cfg: RigConfig, log: Path, step_s: float) -> None:
+    frames = torque_frames(log)
+    assert frames, "no torque command in the log"
+    lim = cfg.limits
+    by_node: dict[int, list[float]] = {}
+    for _, node, torque in frames:
+        assert lim.torque_min_nm - 1e-3 <= torque <= lim.torque_max_nm + 1e-3  # 1 mN·m resolution
+        by_node.setdefault(node, []).append(torque)
+    for torques in by_node.values():
+        rate = np.abs(np.diff(torques)) / step_s
+        assert rate.max() <= lim.torque_rate_max_nmps + 2e-3 / step_s
+
+
+def test_figure_eight_over_the_bus_tracks_like_the_in_process_loop(cfg: RigConfig, tmp_path: Path) -> None:
+    spec = OcpSpec.aerial("analytic-jerk")
+    log = tmp_path / "ctl.log"
+    s = fly(cfg, spec, FigureEight(), 0.2, RunOptions(can_log=log, signals=False))
+    ref = simulate(cfg, spec, FigureEight(), 0.2, plant="rk4").summary
+    assert s["final_state"] == "IDLE" and s["faults"] == []
+    assert s["steps"] == ref["steps"] == 20
+    assert s["solver_failures"] == 0
+    # Encoder quantisation (19 µm), the brake's sag before arming and 1 mN·m torque frames: a small gap.
+    assert s["rms_position_error_m"] == pytest.approx(ref["rms_position_error_m"], rel=0.03)
+    assert s["max_abs_jerk_mps3"] <= cfg.limits.jerk_max_mps3 * 1.05
+    assert s["torque_nm"]["max"] == pytest.approx(ref["torque_nm"]["max"], abs=0.02)
+    assert_bus_torques_within_limits(cfg, log, spec.step_s)
+    assert [t["to"] for t in s["transitions"]] == ["HOMING", "ARMED", "RUNNING", "STOPPING", "IDLE"]
+    assert s["rig"]["watchdog_trips"] == []
+
+
+@pytest.mark.parametrize(
+    ("faults", "name"),
+    [
+        (FaultConfig(silent_node=SilentNode(node=2, from_s=0.2)), "winch_silent"),
+        (FaultConfig(slip=Slip(node=3, offset_m=0.01, at_s=0.2)), "fk_residual"),
+        (FaultConfig(jump_encoder=EncoderJump(node=1, counts=2000, at_s=0.2)), "fk_residual"),
+    ],
+)
+def test_faults_are_detected_and_end_in_the_safe_state(
+    cfg: RigConfig, tmp_path: Path, faults: FaultConfig, name: str
+) -> None:
+    log = tmp_path / "ctl.log"
+    s = fly(cfg, FAST, FigureEight(), 0.5, RunOptions(can_log=log, faults=faults, signals=False))
+    assert [f["name"] for f in s["faults"]] == [name]
+    # Detected within a few cycles of the fault (0.2 s of rig time, ~0.11 s of which homing and arming).
+    assert s["faults"][0]["t_s"] < 0.2 + 0.05
+    assert s["final_state"] == "IDLE"
+    assert [t["to"] for t in s["transitions"]][-3:] == ["FAULT", "STOPPING", "IDLE"]
+    assert_bus_torques_within_limits(cfg, log, FAST.step_s)
+
+
+def test_refuses_to_arm_when_the_encoders_disagree_at_home(cfg: RigConfig, tmp_path: Path) -> None:
+    """A bad encoder before arming: the loop never sends ARM. (A cable that slips on a braked drum is
+    invisible to the encoders until the drum turns: that is the running-fault case above.)"""
+    log = tmp_path / "ctl.log"
+    faults = FaultConfig(jump_encoder=EncoderJump(node=1, counts=2000, at_s=0.0))
+    s = fly(cfg, FAST, FigureEight(), 0.3, RunOptions(can_log=log, faults=faults, signals=False))
+    assert s["steps"] == 0 and s["faults"][0]["name"] in ("not_at_home", "fk_residual")
+    nmt = [fp.decode(f) for f in can.LogReader(str(log)) if f.arbitration_id == 0]
+    assert all(m.command != fp.NmtCode.ARM for m in nmt)
+
+
+def test_garbage_on_the_bus_is_rejected_and_counted_while_the_run_goes_on(cfg: RigConfig) -> None:
+    channel = "cdpr-hil-garbage"
+    noise = can.Bus(interface="virtual", channel=channel)
+    sent = 0
+
+    class Noisy(FigureEight):
+        def positions(self, times_s):  # the goal is asked once per cycle: inject there
+            nonlocal sent
+            noise.send(can.Message(arbitration_id=0x182, data=bytes(8), is_extended_id=False))  # bad CRC
+            noise.send(can.Message(arbitration_id=0x183, data=bytes(3), is_extended_id=False))  # bad DLC
+            noise.send(can.Message(arbitration_id=0x555, data=b"\x01", is_extended_id=False))  # not ours
+            sent += 1
+            return super().positions(times_s)
+
+    try:
+        s = fly(cfg, FAST, Noisy(), 0.2, RunOptions(channel=channel, signals=False))
+    finally:
+        noise.shutdown()
+    assert s["final_state"] == "IDLE" and s["faults"] == [] and s["steps"] == 20
+    assert s["frames"]["rejected"] >= 2 * sent - 4
+    assert set(s["frames"]["rejected_by_reason"]) >= {"bad_crc", "bad_dlc"}
