@@ -1,0 +1,411 @@
+"""The virtual rig's plant: the payload of eq. 1–2 hung on cables from winch drums that are driven or braked.
+
+State: payload position and velocity, and per winch the drum's paid-out cable length ``ℓ`` (what its
+encoder measures) and rate ``ℓ̇`` (m, m/s; positive pays cable out, as the encoder counts). The physical
+cable is ``slip`` longer than the drum says (a cable that slipped on its drum).
+
+**Driven drum** (brake released). The motor's torque ``τ`` reels cable in; with drum inertia ``J``, viscous
+friction ``b`` and Coulomb friction ``c`` (all at the motor shaft, config ``[winch]``) the drum obeys
+``J θ̈ = r t − τ − b θ̇ − c sgn θ̇`` with ``θ = ℓ / r``, so a taut cable's tension is::
+
+    t = τ / r + j ℓ̈ + (b / r²) ℓ̇ + (c / r) sgn ℓ̇,      j = J / r²  (the drum's mass seen at the cable)
+
+A taut, inextensible cable has ``ℓ + slip = L(x_p)``, hence ``ℓ̈ = L̈ = κ − û·ẍ_p`` with
+``κ = (‖ẋ_p‖² − (û·ẋ_p)²) / L``. Putting that into ``m ẍ_p = Σ t û − m g e₃ + F`` gives the coupled system
+solved at every derivative evaluation (not lagged)::
+
+    (m I + j Σ û ûᵀ) ẍ_p = Σ û (τ / r + j κ + friction) − m g e₃ + F
+
+A cable whose tension would come out negative goes slack (active set: the most negative is dropped and
+the system re-solved): it carries no tension and its drum spins on its own, ``j ℓ̈ = −τ/r − friction``.
+When a slack drum's cable is tight again (``ℓ + slip ≤ L``) the cable snaps taut in an inelastic impulse
+between the drum and the payload. With ``J = 0`` the drum is massless: the tension is simply
+``max(0, τ/r + friction)`` and the drum follows the cable, which is the paper's model exactly (with zero
+friction, :func:`Plant.advance` equals ``model.rk4_step`` to rounding). Coulomb friction is regularised as
+``tanh(ℓ̇ / coulomb_speed_mps)`` so that RK4 stays stable through the zero crossing.
+
+**Braked drum** (DISARMED, FAULT, ESTOP, watchdog): the drum stops paying out cable. It is locked at the
+length ``ℓ_lock`` it had when the brake engaged, and the cable from it to the payload is a stiff,
+damped, one-sided spring (the cable's and the brake's compliance)::
+
+    t = max(0, k (L − slip − ℓ_lock) + d L̇)  while L − slip > ℓ_lock,   else 0 (slack)
+
+so the payload stays suspended when every winch brakes (it sags by ``t / k``: a fraction of a millimetre
+with the defaults), and a braked cable still goes slack when the payload moves toward its winch. A
+rigid lock would over-constrain the payload (four cables, three degrees of freedom) and need a
+complementarity solver at every impact; the spring keeps it an ODE. The encoder reads the drum, which is
+``max(ℓ_lock, L − slip)``: the brake's deflection under load shows as a few counts.
+
+A new plant is at rest at the home pose, braked and preloaded so that home is its equilibrium (the
+drums were homed and braked under the payload's weight): a rig that is never armed hangs still.
+
+The floor (``floor_z_m``, default ``limits.z_min_m``) is a contact, not a crash: the payload stops on it and
+a :class:`PlantFault` is recorded. Above the winches (or at a winch) the geometry breaks down: the plant
+halts where it is and records the fault. Integration is RK4 with the inputs held over the step, in
+substeps of at most ``max_substep_s``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cdpr_hil.config import ConfigError, RigConfig
+from cdpr_hil.model import static_tension_distribution
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Integration and contact parameters of the virtual rig's plant (the winch itself is ``cfg.winch``)."""
+
+    # 2.5 ms = 4 RK4 substeps per 10 ms control step, as closed_loop's "rk4" plant.
+    max_substep_s: float = 0.0025
+    # Braked cable: stiff enough to sag 0.2 mm under the paper's payload, soft enough that RK4 at 2.5 ms
+    # is stable (ω h ≈ 0.65), damped to ζ ≈ 0.5.
+    brake_stiffness_npm: float = 1.0e5
+    brake_damping_nspm: float = 400.0
+    coulomb_speed_mps: float = 0.005
+    floor_z_m: float | None = None  # None: limits.z_min_m
+    min_cable_m: float = 0.001  # closer to a winch than this is a fault (the cable direction is lost)
+
+    def __post_init__(self) -> None:
+        for name in ("max_substep_s", "brake_stiffness_npm", "coulomb_speed_mps", "min_cable_m"):
+            if not getattr(self, name) > 0.0:
+                raise ConfigError(f"plant.{name}", f"must be positive, got {getattr(self, name)}")
+        if self.brake_damping_nspm < 0.0:
+            raise ConfigError("plant.brake_damping_nspm", f"must be >= 0, got {self.brake_damping_nspm}")
+
+
+@dataclass(frozen=True)
+class PlantFault:
+    """Something the payload did that a real rig would not survive unhurt; the plant carries on."""
+
+    time_s: float
+    kind: str  # "floor", "above_winches", "at_winch", "diverged"
+    detail: str
+    position_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class PlantState:
+    """A snapshot of the plant (arrays are copies)."""
+
+    time_s: float
+    position_m: np.ndarray
+    velocity_mps: np.ndarray
+    drum_m: np.ndarray  # paid-out length per drum (what the encoder sees)
+    drum_rate_mps: np.ndarray
+    tension_n: np.ndarray
+    braked: np.ndarray
+    slack: np.ndarray
+    slip_m: np.ndarray
+    halted: bool
+    on_floor: bool
+
+    @property
+    def state(self) -> np.ndarray:
+        """``[x_p, ẋ_p]`` as the model and the controller use it."""
+        return np.concatenate([self.position_m, self.velocity_mps])
+
+
+@dataclass
+class _Geometry:
+    length_m: np.ndarray
+    unit: np.ndarray
+    rate_mps: np.ndarray
+    kappa_mps2: np.ndarray  # centripetal part of L̈
+
+
+def _geometry(winches_m: np.ndarray, position_m: np.ndarray, velocity_mps: np.ndarray) -> _Geometry:
+    d = winches_m - position_m
+    length = np.linalg.norm(d, axis=1)
+    unit = d / length[:, None]
+    uv = unit @ velocity_mps
+    return _Geometry(length, unit, -uv, (velocity_mps @ velocity_mps - uv**2) / length)
+
+
+@dataclass
+class _Modes:
+    braked: np.ndarray
+    free: np.ndarray  # driven drum with inertia whose cable is slack
+    lock_m: np.ndarray
+    slip_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+class Plant:
+    """The payload and its drums; mutable, advanced by :meth:`advance` with the motor torques held."""
+
+    def __init__(self, cfg: RigConfig, pcfg: PlantConfig | None = None, position_m: np.ndarray | None = None):
+        self.cfg = cfg
+        self.pcfg = pcfg or PlantConfig()
+        n = cfg.rig.n_winches
+        self.n = n
+        self._w = cfg.rig.winches_array
+        self._m = cfg.rig.mass_kg
+        self._r = cfg.rig.winch_radius_m
+        self._g = np.array([0.0, 0.0, cfg.rig.mass_kg * cfg.rig.gravity_mps2])
+        self._j = cfg.winch.inertia_kgm2 / self._r**2
+        self._visc = cfg.winch.viscous_nms / self._r**2
+        self._coul = cfg.winch.coulomb_nm / self._r
+        self._k = self.pcfg.brake_stiffness_npm
+        self._c = self.pcfg.brake_damping_nspm
+        self.floor_z_m = cfg.limits.z_min_m if self.pcfg.floor_z_m is None else self.pcfg.floor_z_m
+        self.ceiling_z_m = float(self._w[:, 2].max())
+        p = np.asarray(cfg.home.position_m if position_m is None else position_m, dtype=float)
+        geo = _geometry(self._w, p, np.zeros(3))
+        hold = static_tension_distribution(cfg, p).tension_n
+        self._z = np.concatenate([p, np.zeros(3), geo.length_m, np.zeros(n)])
+        self._modes = _Modes(
+            braked=np.ones(n, dtype=bool),
+            free=np.zeros(n, dtype=bool),
+            lock_m=geo.length_m - hold / self._k,
+            slip_m=np.zeros(n),
+        )
+        self.time_s = 0.0
+        self.halted = False
+        self.on_floor = False
+        self.faults: list[PlantFault] = []
+        self._torque = np.zeros(n)
+        self._force = np.zeros(3)
+        self._project(self._torque, self._force)
+
+    # ----------------------------------------------------------------------------------------------------
+    # inputs
+
+    @property
+    def braked(self) -> np.ndarray:
+        return self._modes.braked.copy()
+
+    def set_brakes(self, braked: np.ndarray) -> None:
+        """Engage or release each drum's brake; an engaging brake locks its drum where it is now."""
+        braked = np.asarray(braked, dtype=bool)
+        modes = self._modes
+        engage = braked & ~modes.braked
+        release = ~braked & modes.braked
+        if not (engage.any() or release.any()):
+            return
+        ld = self._z[6 : 6 + self.n]
+        modes.lock_m = np.where(engage, ld, modes.lock_m)
+        modes.free = modes.free & ~engage
+        modes.braked = braked.copy()
+        if self._j > 0.0 and release.any():
+            geo = _geometry(self._w, self._z[:3], self._z[3:6])
+            slack = ld + modes.slip_m > geo.length_m + 1e-12
+            modes.free = modes.free | (release & slack)
+        self._project(self._torque, self._force)
+
+    def add_slip(self, index: int, offset_m: float) -> None:
+        """The cable of winch ``index`` (0-based) slips on its drum: it is ``offset_m`` longer from now on."""
+        self._modes.slip_m[index] += offset_m
+        if self._j > 0.0 and not self._modes.braked[index]:
+            geo = _geometry(self._w, self._z[:3], self._z[3:6])
+            ld = self._z[6 + index]
+            self._modes.free[index] = ld + self._modes.slip_m[index] > geo.length_m[index]
+        self._project(self._torque, self._force)
+
+    # ----------------------------------------------------------------------------------------------------
+    # dynamics
+
+    def _friction_n(self, rate_mps: np.ndarray) -> np.ndarray:
+        """Drum friction seen at the cable (N), opposing the drum's motion."""
+        return self._visc * rate_mps + self._coul * np.tanh(rate_mps / self.pcfg.coulomb_speed_mps)
+
+    def _evaluate(
+        self, z: np.ndarray, torque_nm: np.ndarray, force_n: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ż, tensions, slack mask) with the modes held."""
+        n, modes = self.n, self._modes
+        p, v = z[:3], z[3:6]
+        ldr = z[6 + n :]
+        geo = _geometry(self._w, p, v)
+        tension = np.zeros(n)
+
+        stretch = geo.length_m - modes.slip_m - modes.lock_m
+        taut_braked = modes.braked & (stretch > 0.0)
+        spring = self._k * stretch + self._c * geo.rate_mps
+        tension[taut_braked] = np.maximum(spring[taut_braked], 0.0)
+
+        driven = ~modes.braked
+        drive = torque_nm / self._r
+        friction = self._friction_n(geo.rate_mps)
+        coupled = np.zeros(n, dtype=bool)
+        if self._j == 0.0:
+            tension[driven] = np.maximum(drive[driven] + friction[driven], 0.0)
+        else:
+            coupled = driven & ~modes.free
+
+        force = geo.unit.T @ tension - self._g + force_n
+        accel = force / self._m
+        while coupled.any():
+            u = geo.unit[coupled]
+            mass = self._m * np.eye(3) + self._j * (u.T @ u)
+            rhs = force + u.T @ (drive[coupled] + self._j * geo.kappa_mps2[coupled] + friction[coupled])
+            accel = np.linalg.solve(mass, rhs)
+            t = drive[coupled] + self._j * (geo.kappa_mps2[coupled] - u @ accel) + friction[coupled]
+            if t.min() >= 0.0:
+                tension[coupled] = t
+                break
+            coupled[np.flatnonzero(coupled)[int(np.argmin(t))]] = False
+
+        cable_accel = geo.kappa_mps2 - geo.unit @ accel
+        drum_accel = np.where(taut_braked | (driven & (coupled | (self._j == 0.0))), cable_accel, 0.0)
+        spinning = driven & ~coupled if self._j > 0.0 else np.zeros(n, dtype=bool)
+        if spinning.any():
+            drum_accel[spinning] = -(drive[spinning] + self._friction_n(ldr)[spinning]) / self._j
+        dz = np.concatenate([v, accel, ldr, drum_accel])
+        slack = ~(taut_braked | coupled | (driven & (tension > 0.0)))
+        return dz, tension, slack
+
+    def _project(self, torque_nm: np.ndarray, force_n: np.ndarray) -> None:
+        """Put the drums back on their constraints after a step (or a mode change)."""
+        n, modes, z = self.n, self._modes, self._z
+        geo = _geometry(self._w, z[:3], z[3:6])
+        ld, ldr = z[6 : 6 + n], z[6 + n :]
+        cable = geo.length_m - modes.slip_m
+        braked = modes.braked
+        taut_braked = braked & (cable > modes.lock_m)
+        ld[braked] = np.where(taut_braked[braked], cable[braked], modes.lock_m[braked])
+        ldr[braked] = np.where(taut_braked[braked], geo.rate_mps[braked], 0.0)
+        driven = ~braked
+        if self._j == 0.0:
+            ld[driven] = cable[driven]
+            ldr[driven] = geo.rate_mps[driven]
+            return
+        # Slack drums whose cable is tight again: inelastic impulse between drum and payload.
+        for i in np.flatnonzero(driven & modes.free & (ld <= cable)):
+            coupled = driven & ~modes.free
+            u = geo.unit[coupled]
+            mass = self._m * np.eye(3) + self._j * (u.T @ u)
+            ui = geo.unit[i]
+            m_inv_u = np.linalg.solve(mass, ui)
+            impulse = (-(ui @ z[3:6]) - ldr[i]) / (ui @ m_inv_u + 1.0 / self._j)
+            if impulse > 0.0:
+                z[3:6] += m_inv_u * impulse
+            modes.free[i] = False
+            geo = _geometry(self._w, z[:3], z[3:6])
+        coupled = driven & ~modes.free
+        ld[coupled] = (geo.length_m - modes.slip_m)[coupled]
+        ldr[coupled] = geo.rate_mps[coupled]
+        # Taut drums whose tension would be negative now let go.
+        _, tension, slack = self._evaluate(z, torque_nm, force_n)
+        modes.free = modes.free | (coupled & slack)
+
+    def advance(self, dt_s: float, torque_nm: np.ndarray, external_force_n: np.ndarray | None = None) -> None:
+        """Integrate ``dt_s`` with the motor torques (N·m, used by the driven drums) and force held."""
+        torque = np.asarray(torque_nm, dtype=float)
+        force = np.zeros(3) if external_force_n is None else np.asarray(external_force_n, dtype=float)
+        self._torque, self._force = torque.copy(), force.copy()
+        if dt_s <= 0.0:
+            return
+        if self.halted:
+            self.time_s += dt_s
+            return
+        steps = max(1, math.ceil(dt_s / self.pcfg.max_substep_s - 1e-9))
+        h = dt_s / steps
+        for step in range(steps):
+            z = self._z
+            k1 = self._evaluate(z, torque, force)[0]
+            k2 = self._evaluate(z + 0.5 * h * k1, torque, force)[0]
+            k3 = self._evaluate(z + 0.5 * h * k2, torque, force)[0]
+            k4 = self._evaluate(z + h * k3, torque, force)[0]
+            z_new = z + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            self.time_s += h
+            if not self._accept(z, z_new):
+                self.time_s += dt_s - h * (step + 1)
+                return
+            self._project(torque, force)
+
+    def _accept(self, z_old: np.ndarray, z_new: np.ndarray) -> bool:
+        """Contacts and faults after a substep; False when the plant had to halt."""
+        p = z_new[:3]
+        if not np.all(np.isfinite(z_new)):
+            self._halt("diverged", "the state is no longer finite", z_old)
+            return False
+        if p[2] >= self.ceiling_z_m:
+            self._halt("above_winches", f"z = {p[2]:.4f} m >= the winches' {self.ceiling_z_m:.4f} m", z_new)
+            return False
+        lengths = np.linalg.norm(self._w - p, axis=1)
+        if lengths.min() < self.pcfg.min_cable_m:
+            i = int(np.argmin(lengths))
+            self._halt("at_winch", f"{lengths[i] * 1e3:.2f} mm from winch {i + 1}", z_new)
+            return False
+        if p[2] < self.floor_z_m:
+            z_new[2] = self.floor_z_m
+            z_new[5] = max(z_new[5], 0.0)
+            if not self.on_floor:
+                self._record("floor", f"hit the floor at z = {self.floor_z_m} m", z_new)
+            self.on_floor = True
+        elif p[2] > self.floor_z_m + 1e-6:
+            self.on_floor = False
+        self._z = z_new
+        return True
+
+    def _halt(self, kind: str, detail: str, z: np.ndarray) -> None:
+        self._z = z.copy()
+        self._z[3:6] = 0.0
+        self._z[6 + self.n :] = 0.0
+        self.halted = True
+        self._record(kind, detail + "; the plant is halted", self._z)
+
+    def _record(self, kind: str, detail: str, z: np.ndarray) -> None:
+        pos = (float(z[0]), float(z[1]), float(z[2]))
+        self.faults.append(PlantFault(self.time_s, kind, detail, pos))
+
+    # ----------------------------------------------------------------------------------------------------
+    # outputs
+
+    @property
+    def position_m(self) -> np.ndarray:
+        return self._z[:3].copy()
+
+    @property
+    def velocity_mps(self) -> np.ndarray:
+        return self._z[3:6].copy()
+
+    @property
+    def drum_m(self) -> np.ndarray:
+        return self._z[6 : 6 + self.n].copy()
+
+    @property
+    def drum_rate_mps(self) -> np.ndarray:
+        return self._z[6 + self.n :].copy()
+
+    def tension_n(self, torque_nm: np.ndarray, external_force_n: np.ndarray | None = None) -> np.ndarray:
+        """The cable tensions now if these motor torques (and force) were applied."""
+        force = np.zeros(3) if external_force_n is None else np.asarray(external_force_n, dtype=float)
+        return self._evaluate(self._z, np.asarray(torque_nm, dtype=float), force)[1]
+
+    def acceleration_mps2(
+        self, torque_nm: np.ndarray, external_force_n: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The payload's acceleration now under these torques (the coupled system solved)."""
+        force = np.zeros(3) if external_force_n is None else np.asarray(external_force_n, dtype=float)
+        return self._evaluate(self._z, np.asarray(torque_nm, dtype=float), force)[0][3:6]
+
+    def snapshot(self) -> PlantState:
+        """The state now, with the tensions of the last inputs."""
+        _, tension, slack = self._evaluate(self._z, self._torque, self._force)
+        if self.halted:
+            tension = np.zeros(self.n)
+        return PlantState(
+            time_s=self.time_s,
+            position_m=self.position_m,
+            velocity_mps=self.velocity_mps,
+            drum_m=self.drum_m,
+            drum_rate_mps=self.drum_rate_mps,
+            tension_n=tension,
+            braked=self.braked,
+            slack=slack,
+            slip_m=self._modes.slip_m.copy(),
+            halted=self.halted,
+            on_floor=self.on_floor,
+        )
+
+    def set_state(self, position_m: np.ndarray, velocity_mps: np.ndarray) -> None:
+        """Place the payload (tests, starting poses); braked drums keep their locks."""
+        self._z[:3] = np.asarray(position_m, dtype=float)
+        self._z[3:6] = np.asarray(velocity_mps, dtype=float)
+        self._modes.free[:] = False
+        self._project(self._torque, self._force)

@@ -1,0 +1,85 @@
+"""Opening a python-can bus for the virtual rig (and its tests), with errors that say what to do.
+
+``udp_multicast`` sends real IP multicast: on a machine's normal network its packets leave the machine.
+:func:`open_bus` therefore refuses it unless the process is in a network namespace whose only interface
+is loopback (``unshare -n``, then ``ip link set lo up`` and ``ip route add 239.0.0.0/8 dev lo``), or the
+caller passes ``allow_lan=True`` knowingly.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import socket
+from pathlib import Path
+from typing import Any
+
+import can
+
+DEFAULT_CHANNELS = {"virtual": "cdpr-hil", "udp_multicast": "239.74.163.2", "socketcan": "vcan0"}
+
+
+class BusOpenError(RuntimeError):
+    """A bus that cannot be opened; the message names the interface, the channel and the reason."""
+
+
+def network_interfaces() -> list[str]:
+    """Interfaces of this process's network namespace (not /sys, which shows the mounter's)."""
+    return [name for _, name in socket.if_nameindex()]
+
+
+def loopback_only() -> bool:
+    """True in a private network namespace with nothing but ``lo``."""
+    return all(name == "lo" for name in network_interfaces())
+
+
+def multicast_route_on_lo() -> bool:
+    """True when 239.0.0.0/8 is routed to ``lo`` (what the namespace setup adds)."""
+    try:
+        routes = Path("/proc/self/net/route").read_text().splitlines()[1:]
+    except OSError:
+        return False
+    for line in routes:
+        fields = line.split()
+        # Destination and mask are little-endian hex: 239.0.0.0/8 is 000000EF / 000000FF.
+        if len(fields) >= 8 and fields[0] == "lo" and fields[1] == "000000EF" and fields[7] == "000000FF":
+            return True
+    return False
+
+
+def open_bus(
+    interface: str | None, channel: str | None = None, *, allow_lan: bool = False, **kwargs: Any
+) -> can.BusABC:
+    """A python-can bus; ``interface=None`` takes interface and channel from python-can's own configuration
+    (``can.ini``, ``~/.canrc``, ``CAN_INTERFACE``/``CAN_CHANNEL``). Raises :class:`BusOpenError`."""
+    if interface is None:
+        try:
+            return can.Bus(channel=channel, **kwargs)
+        except (can.CanInterfaceNotImplementedError, NotImplementedError, ValueError) as exc:
+            raise BusOpenError(
+                "no CAN interface given and python-can's configuration (can.ini, ~/.canrc, CAN_INTERFACE) "
+                f"names none that works: {exc}; pass --interface virtual|socketcan|udp_multicast"
+            ) from None
+        except (can.CanError, OSError) as exc:
+            raise BusOpenError(f"cannot open the bus python-can's configuration names: {exc}") from None
+    channel = channel or DEFAULT_CHANNELS.get(interface)
+    where = f"{interface} bus on channel {channel!r}"
+    if interface == "socketcan":
+        names = network_interfaces()
+        if channel not in names:
+            raise BusOpenError(
+                f"{channel} does not exist (this network namespace has {', '.join(names)}): create it with "
+                f"`ip link add dev {channel} type vcan && ip link set up {channel}` (needs the vcan module)"
+            )
+    if interface == "udp_multicast":
+        if importlib.util.find_spec("msgpack") is None:
+            raise BusOpenError(f"{where}: python-can's udp_multicast needs msgpack (python-can[multicast])")
+        if not allow_lan and not loopback_only():
+            raise BusOpenError(
+                f"{where}: refusing to send multicast on this network namespace "
+                f"(interfaces {', '.join(network_interfaces())}): its packets would leave the machine. "
+                "Run inside `unshare -n` with `ip link set lo up` and `ip route add 239.0.0.0/8 dev lo`"
+            )
+    try:
+        return can.Bus(interface=interface, channel=channel, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise BusOpenError(f"cannot open the {where}: {exc}") from None

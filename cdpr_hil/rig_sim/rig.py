@@ -1,0 +1,616 @@
+"""VirtualRig: the winch firmware emulators and the plant, on a python-can bus, under one of two clocks.
+
+The rig owns the world's time (integer nanoseconds since ``start()``, the winches' power-up) and moves it
+forward with :meth:`VirtualRig._advance_to`, which runs every timer, scheduled fault and delayed frame in
+time order and integrates the plant between them (the plant is split exactly at each event, so a brake
+engages at the instant its watchdog tripped).
+
+- **lockstep**: time moves only on SYNC. The k-th frame with SYNC's id (k = 0, 1, ...) moves it to
+  ``t_k = k · period_s``: the plant is integrated from ``t_{k−1}`` with the torques the winches accepted
+  since the previous SYNC held constant (the first SYNC integrates nothing), then each winch that hears
+  the SYNC answers with its EncoderFb for the state at ``t_k``. Every other frame is applied at the current
+  ``t_k``. Watchdog, heartbeats and fault schedules run on this simulated time.
+- **realtime**: time is the wall clock. The rig's thread ticks the world every ``tick_s`` (1 ms); a frame
+  is applied at the instant it reached the bus (its receive timestamp: the world is first brought up to
+  that instant), SYNC is answered at once with the encoders latched at that instant.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import threading
+import time
+import traceback
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from cdpr_hil.config import ConfigError, RigConfig
+from cdpr_hil.kinematics import EncoderMap
+from cdpr_hil.plant import Plant, PlantConfig, PlantState
+from firmware_protocol import (
+    MAX_NODES,
+    DriveState,
+    ErrorBits,
+    FrameKind,
+    ProtocolError,
+    ProtocolMessage,
+    Sync,
+    encode,
+    frame_id,
+    signal_range,
+)
+from firmware_protocol.frames import spec_for_id
+
+from .faults import FaultConfig
+from .firmware import FirmwareConfig, WinchFirmware, seconds_to_ns
+
+CLOCKS = ("lockstep", "realtime")
+SYNC_ID = frame_id(FrameKind.SYNC)
+_POSITION_MIN, _POSITION_MAX = (int(v) for v in signal_range(FrameKind.ENCODER_FEEDBACK, "Position"))
+_VELOCITY_MIN, _VELOCITY_MAX = signal_range(FrameKind.ENCODER_FEEDBACK, "Velocity")
+TRAJECTORY_COLUMNS = ("t_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps")
+
+
+@dataclass(frozen=True)
+class RigSimConfig:
+    """How the virtual rig emulates the hardware (the rig's geometry and winches are the RigConfig)."""
+
+    firmware: FirmwareConfig | None = None  # None: the DBC's timers, torque limit = limits.torque_max_nm
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    counts_at_home: tuple[int, ...] | None = None  # encoder readings at the home pose (default all 0)
+    trajectory_max_samples: int = 100_000  # beyond it the summary's trajectory is thinned 2:1
+
+
+@dataclass(frozen=True)
+class RigState:
+    """What the rig is doing now, for tests and displays."""
+
+    time_s: float
+    syncs: int
+    plant: PlantState
+    drive_states: dict[int, DriveState]
+
+    @property
+    def position_m(self) -> np.ndarray:
+        return self.plant.position_m
+
+    @property
+    def velocity_mps(self) -> np.ndarray:
+        return self.plant.velocity_mps
+
+
+def _kind_name(frame: can.Message) -> str:
+    if frame.is_extended_id:
+        return "unknown"
+    try:
+        return spec_for_id(frame.arbitration_id).kind.value
+    except ProtocolError:
+        return "unknown"
+
+
+class VirtualRig:
+    """The whole rig on ``bus``: one :class:`WinchFirmware` per node (``firmware[node]``) and the plant.
+
+    ``start()`` powers the winches up (each sends its BOOT heartbeat) and starts the receive thread (and in
+    realtime the tick thread); ``stop()`` ends them and closes the frame log. The bus stays the caller's.
+    """
+
+    def __init__(
+        self,
+        cfg: RigConfig,
+        bus: can.BusABC,
+        clock: str = "lockstep",
+        period_s: float = 0.01,
+        faults: FaultConfig | None = None,
+        can_log: str | Path | None = None,
+        sim: RigSimConfig | None = None,
+    ) -> None:
+        if clock not in CLOCKS:
+            raise ConfigError("clock", f"unknown clock {clock!r}: use one of {', '.join(CLOCKS)}")
+        if not (math.isfinite(period_s) and period_s > 0.0):
+            raise ConfigError("period_s", f"must be a positive number of seconds, got {period_s!r}")
+        n = cfg.rig.n_winches
+        if n > MAX_NODES:
+            raise ConfigError(
+                "rig.winches_m", f"the protocol has ids for {MAX_NODES} winches, the rig has {n}"
+            )
+        self.cfg = cfg
+        self.bus = bus
+        self.clock = clock
+        self.period_s = period_s
+        self.faults = faults or FaultConfig()
+        self.sim = sim or RigSimConfig()
+        self.can_log = None if can_log is None else Path(can_log)
+        self.nodes = tuple(range(1, n + 1))
+        self.faults.check_nodes(self.nodes)
+        fw_cfg = self.sim.firmware or FirmwareConfig(torque_limit_nm=cfg.limits.torque_max_nm)
+        self.firmware = {node: WinchFirmware(node, fw_cfg) for node in self.nodes}
+        self.plant = Plant(cfg, self.sim.plant)
+        counts = None if self.sim.counts_at_home is None else np.asarray(self.sim.counts_at_home)
+        self.encoder = EncoderMap.homed(cfg, counts)
+
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._started = False
+        self._stopped = False
+        self._logger: can.Listener | None = None
+        self._t0_ns = 0
+        self._wall_start = 0.0
+        self._wall_end: float | None = None
+        self._now_ns = 0
+        self._period_ns = seconds_to_ns(period_s)
+        self._syncs = 0
+        self._rng = np.random.default_rng(self.faults.seed)
+        self._inbox: collections.deque[tuple[int, can.Message]] = collections.deque()
+        self._last_delivery_ns = 0
+        self._schedule = self._fault_schedule()
+        self._stuck_reading: tuple[int, float] | None = None
+        self._own_ids = {
+            frame_id(kind, node)
+            for node in self.nodes
+            for kind in (FrameKind.EMERGENCY, FrameKind.ENCODER_FEEDBACK, FrameKind.STATUS)
+        }
+        self._received: collections.Counter[str] = collections.Counter()
+        self._sent: collections.Counter[str] = collections.Counter()
+        self._lost_in = 0
+        self._lost_out = 0
+        self._silenced = 0
+        self._echoes = 0
+        self._events: list[dict] = []
+        self._internal_errors: list[str] = []
+        self._plant_faults_seen = 0
+        self._trajectory: list[list[float]] = []
+        self._trajectory_stride = 1
+        self._trajectory_skip = 0
+        self._next_sample_ns = 0
+        self._z_range = [math.inf, -math.inf]
+
+    # ----------------------------------------------------------------------------------------------------
+    # lifecycle
+
+    def start(self) -> VirtualRig:
+        if self._started:
+            raise RuntimeError("VirtualRig.start(): already started (a rig runs once)")
+        self._started = True
+        if self.can_log is not None:
+            self._logger = can.Logger(str(self.can_log))
+        self._wall_start = time.time()
+        self._t0_ns = time.monotonic_ns()
+        with self._lock:
+            self._advance_to(0)  # power-up: every winch sends its BOOT heartbeat
+            self._sample(force=True)
+        self._thread = threading.Thread(target=self._run, name=f"rig-sim-{self.clock}", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the thread and close the log; safe to call twice."""
+        if not self._started or self._stopped:
+            return
+        self._stopped = True
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        with self._lock:
+            if self.clock == "realtime":
+                self._advance_to(self._wall_ns())
+            self._sample(force=True)
+            self._wall_end = time.time()
+            if self._logger is not None:
+                self._logger.stop()
+                self._logger = None
+
+    def __enter__(self) -> VirtualRig:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _wall_ns(self) -> int:
+        return time.monotonic_ns() - self._t0_ns
+
+    def _arrival_ns(self, frame: can.Message) -> int:
+        """Realtime: the rig time a frame reached the bus (its receive timestamp), not when this thread got
+        to it, so a busy machine delays the rig's answers but not the physics of its commands."""
+        wall = self._wall_ns()
+        if not frame.timestamp:
+            return wall
+        arrived = int((frame.timestamp - self._wall_start) * 1e9)
+        return min(max(arrived, self._now_ns), wall)
+
+    def _run(self) -> None:
+        # One thread does everything, in order: wait for a frame or the next tick, take in every frame
+        # already queued, then (realtime) bring the world up to the wall clock. Draining before advancing
+        # keeps a queued command from being applied after time has moved past its arrival.
+        tick_s = self.firmware[self.nodes[0]].config.tick_s
+        next_tick = time.monotonic() + tick_s
+        while not self._stop.is_set():
+            timeout = max(0.0, next_tick - time.monotonic()) if self.clock == "realtime" else 0.05
+            try:
+                frame = self.bus.recv(timeout=timeout)
+                for _ in range(10_000):
+                    if frame is None:
+                        break
+                    self._on_frame(frame)
+                    frame = self.bus.recv(timeout=0.0)
+                if self.clock == "realtime" and time.monotonic() >= next_tick:
+                    with self._lock:
+                        self._advance_to(self._wall_ns())
+                    next_tick = max(next_tick + tick_s, time.monotonic())
+            except (can.CanError, OSError) as exc:
+                if self._stop.is_set():
+                    return
+                self._internal_error(f"bus.recv failed: {exc}")
+                time.sleep(0.05)
+            except Exception:  # noqa: BLE001 - one bad frame must not stop the rig; it is reported
+                self._internal_error(traceback.format_exc())
+
+    def _internal_error(self, text: str) -> None:
+        with self._lock:
+            if len(self._internal_errors) < 100:
+                self._internal_errors.append(text)
+
+    # ----------------------------------------------------------------------------------------------------
+    # frames in
+
+    def _on_frame(self, frame: can.Message) -> None:
+        with self._lock:
+            if not frame.is_extended_id and frame.arbitration_id in self._own_ids:
+                self._echoes += 1  # our own frame looped back (udp_multicast does that)
+                return
+            self._log(frame, rx=True)
+            self._received[_kind_name(frame)] += 1
+            is_sync = (
+                frame.arbitration_id == SYNC_ID and not frame.is_extended_id and not frame.is_error_frame
+            )
+            if self.clock == "realtime":
+                self._advance_to(self._arrival_ns(frame))
+            elif is_sync:
+                # The controller is the time master: the world moves on whether or not the winches hear it.
+                target = self._syncs * self._period_ns
+                self._syncs += 1
+                self._advance_to(target)
+                self._sample(force=True)
+            if self.faults.frame_loss_fraction and self._rng.random() < self.faults.frame_loss_fraction:
+                self._lost_in += 1
+                return
+            delay = self._delay_ns()
+            undelayed = self.clock == "lockstep" and is_sync
+            if not undelayed and (delay or self._inbox):
+                deliver_ns = max(self._now_ns + delay, self._last_delivery_ns)
+                self._last_delivery_ns = deliver_ns
+                self._inbox.append((deliver_ns, frame))
+                if deliver_ns <= self._now_ns:
+                    self._advance_to(self._now_ns)
+                return
+            self._deliver(frame)
+
+    def _delay_ns(self) -> int:
+        f = self.faults
+        if not (f.latency_s or f.jitter_s):
+            return 0
+        jitter = self._rng.uniform(0.0, f.jitter_s) if f.jitter_s else 0.0
+        return seconds_to_ns(f.latency_s + jitter)
+
+    def _deliver(self, frame: can.Message) -> None:
+        for node, fw in self.firmware.items():
+            if not fw.listens_to(frame):
+                continue
+            msg, out = fw.receive(frame, self._now_ns)
+            self._send_all(node, out)
+            if isinstance(msg, Sync):
+                self._answer_sync(node, fw, msg.count)
+        self._sync_brakes()
+
+    def _answer_sync(self, node: int, fw: WinchFirmware, sync_count: int) -> None:
+        counts, velocity = self._encoder_reading(node)
+        if not _POSITION_MIN <= counts <= _POSITION_MAX:
+            counts = min(max(counts, _POSITION_MIN), _POSITION_MAX)
+            fw.conditions |= ErrorBits.ENCODER_FAULT
+            self._send_all(node, fw.raise_error(ErrorBits.ENCODER_FAULT, self._now_ns))
+            self._sync_brakes()
+        else:
+            fw.conditions &= ~ErrorBits.ENCODER_FAULT
+        velocity = min(max(velocity, _VELOCITY_MIN), _VELOCITY_MAX)
+        self._send(node, fw.feedback(counts, velocity, sync_count))
+
+    # ----------------------------------------------------------------------------------------------------
+    # the encoder
+
+    def _true_counts(self, node: int) -> tuple[float, float]:
+        i = node - 1
+        lpc = self.encoder.length_per_count_m
+        counts = self.encoder.home_counts[i] + (self.plant.drum_m[i] - self.encoder.home_lengths_m[i]) / lpc
+        jump = self.faults.jump_encoder
+        if jump is not None and jump.node == node and self._now_ns >= seconds_to_ns(jump.at_s):
+            counts += jump.counts
+        return float(counts), float(self.plant.drum_rate_mps[i] / lpc)
+
+    def _encoder_reading(self, node: int) -> tuple[int, float]:
+        stuck = self.faults.stuck_encoder
+        if stuck is not None and stuck.node == node and self._stuck_reading is not None:
+            return self._stuck_reading
+        counts, velocity = self._true_counts(node)
+        if self.faults.encoder_noise_counts:
+            counts += self._rng.normal(0.0, self.faults.encoder_noise_counts)
+        return int(np.rint(counts)), velocity
+
+    # ----------------------------------------------------------------------------------------------------
+    # frames out
+
+    def _send_all(self, node: int, messages: list[ProtocolMessage]) -> None:
+        for msg in messages:
+            self._send(node, msg)
+
+    def _send(self, node: int, msg: ProtocolMessage) -> None:
+        silent = self.faults.silent_node
+        if silent is not None and silent.node == node and self._now_ns >= seconds_to_ns(silent.from_s):
+            self._silenced += 1
+            return
+        frame = encode(msg)
+        if self.faults.frame_loss_fraction and self._rng.random() < self.faults.frame_loss_fraction:
+            self._lost_out += 1
+            return
+        frame.timestamp = time.time()
+        frame.is_rx = False
+        try:
+            self.bus.send(frame)
+        except (can.CanError, OSError) as exc:
+            self._internal_error(f"bus.send of {msg} failed: {exc}")
+            return
+        self._sent[msg.KIND.value] += 1
+        self._log(frame, rx=False)
+
+    def _log(self, frame: can.Message, rx: bool) -> None:
+        if self._logger is None:
+            return
+        if rx and not frame.timestamp:
+            frame.timestamp = time.time()
+        self._logger.on_message_received(frame)
+
+    # ----------------------------------------------------------------------------------------------------
+    # time
+
+    def _fault_schedule(self) -> list[tuple[int, str]]:
+        f = self.faults
+        entries: list[tuple[int, str]] = []
+        if f.push is not None:
+            entries += [(seconds_to_ns(f.push.at_s), "push_start"), (self._push_end_ns(), "push_end")]
+        if f.slip is not None:
+            entries.append((seconds_to_ns(f.slip.at_s), "slip"))
+        if f.stuck_encoder is not None:
+            entries.append((seconds_to_ns(f.stuck_encoder.from_s), "stuck_encoder"))
+        if f.jump_encoder is not None:
+            entries.append((seconds_to_ns(f.jump_encoder.at_s), "jump_encoder"))
+        if f.silent_node is not None:
+            entries.append((seconds_to_ns(f.silent_node.from_s), "silent_node"))
+        return sorted(entries)
+
+    def _push_end_ns(self) -> int:
+        push = self.faults.push
+        assert push is not None
+        return seconds_to_ns(push.at_s) + seconds_to_ns(push.duration_s)
+
+    def _push_force_n(self) -> np.ndarray | None:
+        push = self.faults.push
+        if push is None or not seconds_to_ns(push.at_s) <= self._now_ns < self._push_end_ns():
+            return None
+        return np.asarray(push.force_n, dtype=float)
+
+    def _next_event_ns(self) -> int:
+        times = [fw.next_event_ns() for fw in self.firmware.values()]
+        if self._schedule:
+            times.append(self._schedule[0][0])
+        if self._inbox:
+            times.append(self._inbox[0][0])
+        return min(times)
+
+    def _advance_to(self, t_ns: int) -> None:
+        """Bring the world up to ``t_ns``: events in time order, the plant integrated between them."""
+        while True:
+            t_event = self._next_event_ns()
+            if t_event > t_ns:
+                break
+            t_event = max(t_event, self._now_ns)
+            self._integrate_to(t_event)
+            self._run_events(t_event)
+        self._integrate_to(t_ns)
+
+    def _run_events(self, t_ns: int) -> None:
+        while self._schedule and self._schedule[0][0] <= t_ns:
+            self._apply_fault(self._schedule.pop(0)[1])
+        for node, fw in self.firmware.items():
+            self._send_all(node, fw.tick(t_ns))
+        while self._inbox and self._inbox[0][0] <= t_ns:
+            self._deliver(self._inbox.popleft()[1])
+        self._sync_brakes()
+
+    def _apply_fault(self, name: str) -> None:
+        f = self.faults
+        if name == "push_start":
+            assert f.push is not None
+            self._event("injected", "push", f"{list(f.push.force_n)} N for {f.push.duration_s} s")
+        elif name == "push_end":
+            self._event("injected", "push_end", "the push is over")
+        elif name == "slip":
+            assert f.slip is not None
+            self.plant.add_slip(f.slip.node - 1, f.slip.offset_m)
+            self._event("injected", "slip", f"node {f.slip.node}'s cable slipped {f.slip.offset_m} m")
+        elif name == "stuck_encoder":
+            assert f.stuck_encoder is not None
+            counts, _ = self._true_counts(f.stuck_encoder.node)
+            self._stuck_reading = (int(np.rint(counts)), 0.0)
+            self._event("injected", "stuck_encoder", f"node {f.stuck_encoder.node} stuck at {counts:.0f}")
+        elif name == "jump_encoder":
+            assert f.jump_encoder is not None
+            j = f.jump_encoder
+            self._event("injected", "jump_encoder", f"node {j.node}'s encoder jumped {j.counts} counts")
+        elif name == "silent_node":
+            assert f.silent_node is not None
+            self._event("injected", "silent_node", f"node {f.silent_node.node} stopped transmitting")
+
+    def _sync_brakes(self) -> None:
+        self.plant.set_brakes(np.array([self.firmware[n].brake_engaged for n in self.nodes]))
+
+    def _integrate_to(self, t_ns: int) -> None:
+        if t_ns <= self._now_ns:
+            return
+        self._sync_brakes()
+        torque = np.array([self.firmware[n].torque_nm for n in self.nodes])
+        self.plant.advance((t_ns - self._now_ns) / 1e9, torque, self._push_force_n())
+        self._now_ns = t_ns
+        for fault in self.plant.faults[self._plant_faults_seen :]:
+            self._event("plant", fault.kind, fault.detail)
+        self._plant_faults_seen = len(self.plant.faults)
+        if self.clock == "realtime" and t_ns >= self._next_sample_ns:
+            self._sample()
+
+    def _event(self, source: str, kind: str, detail: str) -> None:
+        self._events.append({"time_s": self._now_ns / 1e9, "source": source, "kind": kind, "detail": detail})
+
+    def _sample(self, force: bool = False) -> None:
+        if not force and self._now_ns < self._next_sample_ns:
+            return
+        self._next_sample_ns = self._now_ns + self._period_ns
+        z = self.plant.position_m[2]
+        self._z_range = [min(self._z_range[0], z), max(self._z_range[1], z)]
+        self._trajectory_skip += 1
+        if self._trajectory_skip < self._trajectory_stride:
+            return
+        self._trajectory_skip = 0
+        row = [self._now_ns / 1e9, *self.plant.position_m.tolist(), *self.plant.velocity_mps.tolist()]
+        if self._trajectory and self._trajectory[-1][0] == row[0]:
+            self._trajectory[-1] = row
+        else:
+            self._trajectory.append(row)
+        if len(self._trajectory) > self.sim.trajectory_max_samples:
+            self._trajectory = self._trajectory[::2]
+            self._trajectory_stride *= 2
+
+    # ----------------------------------------------------------------------------------------------------
+    # what tests and the summary read
+
+    @property
+    def time_s(self) -> float:
+        with self._lock:
+            return self._now_ns / 1e9
+
+    @property
+    def state(self) -> RigState:
+        with self._lock:
+            return RigState(
+                time_s=self._now_ns / 1e9,
+                syncs=self._syncs,
+                plant=self.plant.snapshot(),
+                drive_states={n: fw.state for n, fw in self.firmware.items()},
+            )
+
+    def trajectory(self) -> np.ndarray:
+        """Samples (columns TRAJECTORY_COLUMNS): at every SYNC in lockstep, every period in realtime."""
+        with self._lock:
+            return np.array(self._trajectory, dtype=float).reshape(-1, len(TRAJECTORY_COLUMNS))
+
+    @property
+    def internal_errors(self) -> list[str]:
+        with self._lock:
+            return list(self._internal_errors)
+
+    def summary(self) -> dict:
+        """Everything the rig saw, JSON-serialisable."""
+        with self._lock:
+            nodes = {}
+            rejected: collections.Counter[str] = collections.Counter()
+            trips = []
+            faults = list(self._events)
+            for node, fw in self.firmware.items():
+                rejected.update(fw.rejected)
+                trips += [{"node": node, "time_s": t / 1e9} for t in fw.watchdog_trips_ns]
+                for t, kind, text in fw.events:
+                    if kind == "watchdog" or (kind == "state" and ("-> FAULT" in text or "-> ESTOP" in text)):
+                        faults.append(
+                            {"time_s": t / 1e9, "source": f"node {node}", "kind": kind, "detail": text}
+                        )
+                nodes[str(node)] = {
+                    "state": fw.state.name,
+                    "errors": _bit_names(fw.errors),
+                    "torque_nm": fw.torque_nm,
+                    "brake_engaged": fw.brake_engaged,
+                    "accepted": dict(fw.accepted),
+                    "rejected": dict(fw.rejected),
+                    "fail_safe_violations": dict(fw.fail_safe_violations),
+                    "rx_rejected": fw.rx_rejected,
+                    "commands_applied": fw.commands_applied,
+                    "commands_not_applied": fw.commands_not_applied,
+                    "watchdog_trips_s": [t / 1e9 for t in fw.watchdog_trips_ns],
+                    "events": [[t / 1e9, kind, text] for t, kind, text in fw.events],
+                }
+            snap = self.plant.snapshot()
+            wall_end = self._wall_end if self._wall_end is not None else time.time()
+            return {
+                "clock": self.clock,
+                "period_s": self.period_s,
+                "sim_time_s": self._now_ns / 1e9,
+                "wall_time_s": wall_end - self._wall_start if self._started else 0.0,
+                "syncs": self._syncs,
+                "frames": {
+                    "received": dict(self._received),
+                    "sent": dict(self._sent),
+                    "lost_in": self._lost_in,
+                    "lost_out": self._lost_out,
+                    "silenced": self._silenced,
+                    "echoes_ignored": self._echoes,
+                    "accepted": _sum_counters(fw.accepted for fw in self.firmware.values()),
+                },
+                "rejected": dict(rejected),
+                "watchdog_trips": sorted(trips, key=lambda d: (d["time_s"], d["node"])),
+                "faults": sorted(faults, key=lambda d: d["time_s"]),
+                "injected": _jsonable(asdict(self.faults)),
+                "nodes": nodes,
+                "plant": {
+                    "position_m": snap.position_m.tolist(),
+                    "velocity_mps": snap.velocity_mps.tolist(),
+                    "tension_n": snap.tension_n.tolist(),
+                    "halted": snap.halted,
+                    "on_floor": snap.on_floor,
+                    "faults": [asdict(f) for f in self.plant.faults],
+                    "z_m": {"min": self._z_range[0], "max": self._z_range[1]},
+                },
+                "trajectory": {
+                    "columns": list(TRAJECTORY_COLUMNS),
+                    "samples": [list(r) for r in self._trajectory],
+                },
+                "internal_errors": list(self._internal_errors),
+            }
+
+    def write_summary(self, path: str | Path) -> None:
+        """The summary as JSON, written whole (a reader never sees half a file)."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(self.summary(), indent=1) + "\n", encoding="utf-8")
+        tmp.replace(path)
+
+
+def _bit_names(errors: ErrorBits) -> list[str]:
+    return [bit.name for bit in ErrorBits if bit and bit in errors and bit.name]
+
+
+def _sum_counters(counters: Iterator[collections.Counter[str]]) -> dict[str, int]:
+    total: collections.Counter[str] = collections.Counter()
+    for c in counters:
+        total.update(c)
+    return dict(total)
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value
