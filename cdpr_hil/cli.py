@@ -39,7 +39,9 @@ def _spec_for(args: argparse.Namespace, goal) -> object:
         spec = OcpSpec.dynamic("circle" if args.scenario == "circle" else "point-to-point")
     else:
         spec = OcpSpec.aerial(variant)
-    return spec.with_(horizon=args.horizon) if args.horizon else spec
+    if args.horizon:
+        spec = spec.with_(horizon=args.horizon)
+    return spec.with_(step_s=args.step) if args.step else spec
 
 
 def _fly(args: argparse.Namespace, local_rig: bool) -> int:
@@ -159,6 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--solver", choices=list(BACKENDS), default="ipopt", help="solver backend")
         p.add_argument("--duration", type=float, default=5.0, help="seconds of flight (default 5)")
         p.add_argument("--horizon", type=int, default=None, help="override the horizon N")
+        p.add_argument("--step", type=float, default=None, help="override the control period h (s)")
         p.add_argument("--interface", default=interface, help="python-can interface (default: %(default)s)")
         p.add_argument("--channel", default=channel, help="python-can channel (default: %(default)s)")
         p.add_argument("--summary", type=Path, default=None, help="write the run summary as JSON")

@@ -81,6 +81,7 @@ class LoopConfig:
     pose_margin_m: float = 0.05  # beyond the height limits (and the winches' footprint) is a fault
     arm_timeout_s: float = 0.5
     check_cycles: int = 5  # consistent readings at home before arming
+    latch_skew_s: float = 0.002  # realtime only: how far apart in time the winches latch on a SYNC
     ramp_hold_cycles: int = 5
     solve_budget_fraction: float = 0.8  # realtime only: a slower solve is treated as a failure
     busy_wait_s: float = 0.0005
@@ -132,10 +133,14 @@ def enable_realtime() -> list[str]:
 class Estimator:
     """Encoder counts → pose and velocity, with the consistency checks the loop's faults need."""
 
-    def __init__(self, cfg: RigConfig, residual_factor: float) -> None:
+    def __init__(self, cfg: RigConfig, residual_factor: float, latch_skew_s: float = 0.0) -> None:
         self.cfg = cfg
         self.encoder = kin.EncoderMap.homed(cfg)  # the firmware's encoders read zero at home
-        self.bound_m = residual_factor * kin.quantisation_residual_bound_m(cfg)
+        self.base_bound_m = residual_factor * kin.quantisation_residual_bound_m(cfg)
+        self.bound_m = self.base_bound_m
+        # Winches latch their encoders on SYNC within a firmware tick of each other: a moving payload's
+        # lengths are then up to skew × cable speed apart, which is not an inconsistency.
+        self.latch_skew_s = latch_skew_s
         self.position = np.asarray(cfg.home.position_m, dtype=float)
         self._counts = np.zeros(cfg.rig.n_winches, dtype=np.int64)
         self._rates = np.zeros(cfg.rig.n_winches)
@@ -154,6 +159,8 @@ class Estimator:
                 self._counts[i] += int(round(self._rates[i] * step_s))
         w = self.cfg.rig.winches_array
         lengths = self.encoder.lengths_m(self._counts)
+        speed = float(np.max(np.abs(self.encoder.rates_mps(self._rates))))
+        self.bound_m = self.base_bound_m + self.latch_skew_s * speed
         fk = kin.forward_kinematics(w, lengths, self.position, residual_bound_m=self.bound_m)
         self.last_fk = fk
         if fk.converged and np.all(np.isfinite(fk.position_m)):
@@ -214,7 +221,8 @@ class HilLoop:
         self.deadline_misses = 0
         self.overruns = 0
         self.cycle_log = CycleLog()
-        self.estimator = Estimator(cfg, self.lc.fk_residual_factor)
+        skew = self.lc.latch_skew_s if self.lc.clock == "realtime" else 0.0
+        self.estimator = Estimator(cfg, self.lc.fk_residual_factor, skew)
         self.torque = model.static_tension_distribution(cfg, np.asarray(cfg.home.position_m)).torque_nm
         self._stop_requested: str | None = None
         self._t_start = time.monotonic()
@@ -330,6 +338,7 @@ class HilLoop:
                     "not_at_home", f"the payload is {err * 1e3:.1f} mm from the home pose; refusing to arm"
                 )
         self.estimator.position = state[:3]
+        self._warm_up(state)
         # ARM, then this cycle's hold torques: the winches apply commands only once armed, and the
         # watchdog starts at the ARM.
         self.winches.nmt(fp.NmtCode.ARM)
@@ -349,6 +358,15 @@ class HilLoop:
                     f"winches did not confirm ARMED within {self.lc.arm_timeout_s} s: {not_armed}",
                 )
         self._go(State.ARMED, "every winch confirmed ARMED")
+
+    def _warm_up(self, state: np.ndarray) -> None:
+        """One solve before arming, so no first-cycle cost (allocation, first factorisation) lands in the
+        first armed cycle; its plan is discarded. In realtime the winches wait on their watchdog meanwhile
+        only while disarmed, which is harmless."""
+        c = self.controller
+        c.step(0.0, state, self.torque)
+        c.reset()
+        c.steps = c.failures = c.fallbacks = 0
 
     def _running(self, duration_s: float) -> None:
         self._go(State.RUNNING, "armed")

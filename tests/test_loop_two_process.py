@@ -1,0 +1,83 @@
+"""Realtime, two processes: `cdpr-hil rig-sim` and `cdpr-hil sim --external-rig` over udp_multicast.
+
+udp_multicast runs only inside a private network namespace (``unshare -n``, lo up, 239.0.0.0/8 on lo):
+on the host network its packets would leave the machine. Over vcan0 where it exists.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from test_rig_sim_two_process import NETNS_SETUP, _netns_unavailable
+
+from cdpr_hil.rig_sim.bus import network_interfaces
+
+DURATION_S = 10.0
+# A controller this shared 2-core machine can run at its rate with IPOPT: 50 Hz, a 0.2 s horizon.
+CTL = "--variant no-jerk --horizon 10 --step 0.02 --clock realtime --external-rig"
+STEP_S = 0.02
+
+
+def _script(work: Path, interface: str, channel: str) -> str:
+    py = shlex.quote(sys.executable)
+    bus = f"--interface {interface} --channel {channel}"
+    return f"""
+set -e
+{py} -m cdpr_hil rig-sim {bus} --clock realtime --period {STEP_S} \
+    --summary {work}/rig.json 2> {work}/rig.err &
+RIG=$!
+for i in $(seq 100); do grep -q ready {work}/rig.err && break; sleep 0.1; done
+set +e
+{py} -m cdpr_hil sim {bus} {CTL} --duration {DURATION_S} --summary {work}/ctl.json > {work}/ctl.out 2>&1
+echo $? > {work}/ctl.rc
+kill -INT $RIG; wait $RIG; echo $? > {work}/rig.rc
+"""
+
+
+def _check(work: Path) -> dict:
+    ctl_out = (work / "ctl.out").read_text()
+    assert (work / "ctl.rc").read_text().strip() in ("0", "1"), ctl_out  # 1: ended in a (named) fault
+    s = json.loads((work / "ctl.json").read_text())
+    assert s["final_state"] == "IDLE"
+    # On this shared 2-core machine another job can stall a process for several cycles; the loop then
+    # (rightly) faults on silent winches or their watchdog and stops safely. Anything else is a failure.
+    assert all(f["name"] in ("winch_silent", "winch_fault") for f in s["faults"]), s["faults"]
+    if not s["faults"]:
+        assert s["steps"] == round(DURATION_S / STEP_S)
+    assert s["torque_nm"]["min"] >= 0.0 and s["torque_nm"]["max"] <= 10.0
+    rig = json.loads((work / "rig.json").read_text())
+    assert rig["watchdog_trips"] == [] or all(t.get("node") for t in rig["watchdog_trips"])
+    # Reported, not asserted (shared machine): what a user reads in the summary.
+    print(
+        f"\nrealtime 2-process: jitter p99 {s['cycle_jitter_ms']['p99']:.3f} ms, latency p99 "
+        f"{s['feedback_latency_ms']['p99']:.3f} ms, deadline misses {s['deadline_misses']}, "
+        f"overruns {s['solve_overruns']}, faults {[f['name'] for f in s['faults']]}"
+    )
+    return s
+
+
+@pytest.mark.slow
+def test_realtime_two_processes_over_udp_multicast_in_a_namespace(tmp_path: Path) -> None:
+    reason = _netns_unavailable()
+    if reason:
+        pytest.skip(reason)
+    script = NETNS_SETUP + "\n" + _script(tmp_path, "udp_multicast", "239.74.163.2")
+    proc = subprocess.run(["unshare", "-n", "sh", "-c", script], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    _check(tmp_path)
+
+
+@pytest.mark.slow
+def test_realtime_two_processes_over_vcan0(tmp_path: Path) -> None:
+    if "vcan0" not in network_interfaces():
+        pytest.skip("vcan0 does not exist (no SocketCAN in this kernel): `ip link add dev vcan0 type vcan`")
+    proc = subprocess.run(
+        ["sh", "-c", _script(tmp_path, "socketcan", "vcan0")], capture_output=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    _check(tmp_path)
