@@ -119,6 +119,25 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return _fly(args, local_rig=False)
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from cdpr_hil.config import load_rig
+    from cdpr_hil.replay import replay
+
+    cfg = load_rig(args.rig)
+    rrd = args.rrd or args.can_log.with_suffix(".rrd")
+    try:
+        r = replay(cfg, args.can_log, rrd)
+    except FileNotFoundError as exc:
+        print(f"cdpr-hil: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    rejected = ", ".join(f"{k} {v}" for k, v in r.rejected.items()) or "none"
+    print(
+        f"{r.cycles} cycles from {r.frames} frames ({r.incomplete_cycles} incomplete cycles skipped; "
+        f"rejected: {rejected}); wrote {rrd}"
+    )
+    return EXIT_OK
+
+
 def _cmd_view(args: argparse.Namespace) -> int:
     from cdpr_hil.telemetry import view
 
@@ -198,6 +217,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     rig_sim.add_arguments(p)
     p.set_defaults(func=rig_sim.run)
+
+    p = sub.add_parser("replay", help="rebuild telemetry (.rrd) from a recorded CAN log")
+    p.add_argument("can_log", type=Path, help="a python-can log (.log, .asc, .blf, ...)")
+    p.add_argument("--rrd", type=Path, default=None, help="output (default: the log's name with .rrd)")
+    _add_rig(p)
+    p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser("view", help="open a recorded .rrd in the rerun viewer")
     p.add_argument("file", type=Path)

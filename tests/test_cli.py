@@ -85,3 +85,27 @@ def test_sim_records_telemetry_for_every_step(tmp_path: Path) -> None:
     assert steps == 10
     assert rows["world/payload"] == steps
     assert all(rows[f"plots/torque/{i}"] == steps for i in range(1, 5))
+
+
+def test_replay_rebuilds_telemetry_from_a_can_log(tmp_path: Path) -> None:
+    from collections import defaultdict
+
+    from rerun.chunk import RrdReader
+
+    log, summary, rrd = tmp_path / "ctl.log", tmp_path / "s.json", tmp_path / "replay.rrd"
+    argv = ["sim", "--variant", "no-jerk", "--horizon", "20", "--duration", "0.2"]
+    assert main([*argv, "--can-log", str(log), "--summary", str(summary)]) == 0
+    s = json.loads(summary.read_text())
+    assert main(["replay", str(log), "--rrd", str(rrd)]) == 0
+    rows: dict[str, int] = defaultdict(int)
+    for chunk in RrdReader(rrd).stream():
+        batch = chunk.to_record_batch()
+        if "cycle" in batch.schema.names:
+            rows[chunk.entity_path.lstrip("/")] += batch.num_rows
+    # Every SYNC with a full set of answers and commands: homing, arming, the flight, the stop.
+    assert rows["world/payload"] >= s["steps"]
+    assert rows["world/payload"] <= s["cycles"]
+
+
+def test_replay_of_a_missing_log_is_a_usage_error(tmp_path: Path) -> None:
+    assert main(["replay", str(tmp_path / "none.log")]) == EXIT_USAGE

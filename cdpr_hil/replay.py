@@ -1,0 +1,124 @@
+"""Rebuild telemetry from a recorded CAN log: encoder frames → forward-kinematics pose, torque frames →
+commanded torques, so a run on the real rig can be looked at later (``cdpr-hil replay``).
+
+A cycle is one SYNC: its encoder answers (matched by ``sync_count``) give the pose, and the torque
+commands sent after it, until the next SYNC, are what the controller decided. Frames that do not decode
+are counted, never guessed at. The encoders' homing convention is the loop's (zero counts at home).
+"""
+
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+import firmware_protocol as fp
+from cdpr_hil import kinematics as kin
+from cdpr_hil import model
+from cdpr_hil.config import RigConfig
+from cdpr_hil.telemetry import CycleRecord, open_sink
+
+
+@dataclass
+class ReplayResult:
+    cycles: int = 0
+    frames: int = 0
+    rejected: collections.Counter = field(default_factory=collections.Counter)
+    incomplete_cycles: int = 0
+    positions_m: list[np.ndarray] = field(default_factory=list)
+    torques_nm: list[np.ndarray] = field(default_factory=list)
+
+
+def _cycles(log: Path, n: int, result: ReplayResult):
+    """Yield (t_s, counts, rates, torques) per SYNC whose feedback is complete."""
+    t0 = None
+    sync = None
+    counts: dict[int, int] = {}
+    rates: dict[int, float] = {}
+    torques: dict[int, float] = {}
+
+    def flush():
+        if sync is None:
+            return None
+        if len(counts) == n and len(torques) == n:
+            nodes = range(1, n + 1)
+            return (
+                sync[1],
+                np.array([counts[i] for i in nodes]),
+                np.array([rates[i] for i in nodes]),
+                np.array([torques[i] for i in nodes]),
+            )
+        result.incomplete_cycles += 1
+        return None
+
+    for frame in can.LogReader(str(log)):
+        result.frames += 1
+        try:
+            msg = fp.decode(frame)
+        except fp.ProtocolError as exc:
+            result.rejected[str(exc.reason)] += 1
+            continue
+        if isinstance(msg, fp.Sync):
+            done = flush()
+            if done is not None:
+                yield done
+            t0 = frame.timestamp if t0 is None else t0
+            sync = (msg.count, frame.timestamp - t0)
+            counts, rates, torques = {}, {}, {}
+        elif isinstance(msg, fp.EncoderFeedback) and sync is not None and msg.sync_count == sync[0]:
+            counts[msg.node] = msg.position_counts
+            rates[msg.node] = msg.velocity_counts_per_s
+        elif isinstance(msg, fp.TorqueCommand) and sync is not None:
+            torques[msg.node] = msg.torque_nm
+    done = flush()
+    if done is not None:
+        yield done
+
+
+def replay(cfg: RigConfig, log: str | Path, rrd: str | Path) -> ReplayResult:
+    """Decode ``log`` and write the rebuilt telemetry to ``rrd``."""
+    log = Path(log)
+    if not log.is_file():
+        raise FileNotFoundError(f"no CAN log at {log}")
+    n = cfg.rig.n_winches
+    w = cfg.rig.winches_array
+    enc = kin.EncoderMap.homed(cfg)
+    bound = 50 * kin.quantisation_residual_bound_m(cfg)
+    result = ReplayResult()
+    pos = np.asarray(cfg.home.position_m, dtype=float)
+    prev_t, prev_torque = None, None
+    nan3 = np.full(3, np.nan)
+    sink = open_sink(rrd, cfg=cfg, recording_name=f"cdpr-hil replay {log.name}")
+    with sink:
+        for t_s, counts, rates, torque in _cycles(log, n, result):
+            fk = kin.forward_kinematics(w, enc.lengths_m(counts), pos, residual_bound_m=bound)
+            if fk.converged:
+                pos = fk.position_m
+            vel = kin.velocity_from_rates(w, pos, enc.rates_mps(rates))
+            dt = (t_s - prev_t) if prev_t is not None else None
+            rate = (torque - prev_torque) / dt if dt else np.zeros(n)
+            if not fk.consistent:
+                sink.log_event(
+                    t_s, "warn", f"inconsistent cable lengths: RMS residual {fk.rms_residual_m:.4g} m"
+                )
+            sink.log_cycle(
+                CycleRecord(
+                    cycle=result.cycles,
+                    t_s=t_s,
+                    position_m=pos,
+                    velocity_mps=vel,
+                    goal_m=nan3,
+                    torque_nm=torque,
+                    tension_n=torque / cfg.rig.winch_radius_m,
+                    torque_rate_nmps=rate,
+                    jerk_mps3=model.jerk(cfg, pos, vel, torque, rate),
+                )
+            )
+            result.positions_m.append(pos.copy())
+            result.torques_nm.append(torque)
+            result.cycles += 1
+            prev_t, prev_torque = t_s, torque
+    return result
