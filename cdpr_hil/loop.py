@@ -229,6 +229,7 @@ class HilLoop:
         self._next_deadline = 0.0
         self._timeout = self.lc.feedback_timeout_s or (1.0 if self.lc.clock == "lockstep" else 0.4 * self.h)
         self.notes: list[str] = []
+        self._drive_states: tuple = ()
 
     # ------------------------------------------------------------------------------------------ helpers
 
@@ -274,6 +275,10 @@ class HilLoop:
 
     def _read_estimate(self) -> tuple[np.ndarray, Feedback]:
         fb = self.winches.read(self._timeout)
+        drive_states = tuple(self.winches.states().values())
+        if drive_states != self._drive_states:
+            self._drive_states = drive_states
+            self.sink.log_winch_states(self._t(), [s.name if s else "SILENT" for s in drive_states])
         state, fk = self.estimator.update(fb, self.winches.nodes, self.h)
         silent = [n for n, m in zip(self.winches.nodes, self.estimator.missing_cycles, strict=True) if m > 0]
         if any(self.estimator.missing_cycles > self.lc.max_missing_cycles):

@@ -33,7 +33,8 @@ damped, one-sided spring (the cable's and the brake's compliance)::
 so the payload stays suspended when every winch brakes (it sags by ``t / k``: a fraction of a millimetre
 with the defaults), and a braked cable still goes slack when the payload moves toward its winch. A
 rigid lock would over-constrain the payload (four cables, three degrees of freedom) and need a
-complementarity solver at every impact; the spring keeps it an ODE. The encoder reads the drum, which is
+complementarity solver at every impact; the spring keeps it an ODE. A locked drum's inertia and friction
+play no part (it does not turn). The encoder reads the drum, which is
 ``max(ℓ_lock, L − slip)``: the brake's deflection under load shows as a few counts.
 
 A new plant is at rest at the home pose, braked and preloaded so that home is its equilibrium (the
