@@ -48,7 +48,7 @@ def fly(cfg: RigConfig, spec: OcpSpec, goal: Goal, duration_s: float, opts: RunO
     sink = None
     winches = None
     try:
-        if opts.interface is None:
+        if opts.interface is None and opts.local_rig:
             # python-can's virtual bus delivers a frame to every other instance on the same channel.
             channel = opts.channel or f"cdpr-hil-{os.getpid()}-{next(_channels)}"
             ctl_bus = can.Bus(interface="virtual", channel=channel)
@@ -59,6 +59,7 @@ def fly(cfg: RigConfig, spec: OcpSpec, goal: Goal, duration_s: float, opts: RunO
             channel = opts.channel
         if opts.local_rig:
             rig_bus = can.Bus(interface="virtual", channel=channel) if opts.interface is None else None
+            # (with an interface named, the rig gets its own connection to that bus)
             if rig_bus is None:
                 rig_bus = open_bus(opts.interface, opts.channel)
             buses.append(rig_bus)

@@ -207,8 +207,13 @@ def build_parser() -> argparse.ArgumentParser:
     faults_cli.add_arguments(p)
     p.set_defaults(func=_cmd_sim)
 
-    p = sub.add_parser("run", help="fly the real rig (SocketCAN), with an arming confirmation")
-    fly_arguments(p, "socketcan", "can0")
+    p = sub.add_parser(
+        "run",
+        help="fly the real rig, with an arming confirmation",
+        description="Fly the real rig: e.g. --interface socketcan --channel can0. Without --interface, "
+        "python-can's own configuration (can.ini, ~/.canrc, CAN_INTERFACE/CAN_CHANNEL) names the bus.",
+    )
+    fly_arguments(p, None, None)
     p.add_argument("--yes", action="store_true", help="arm without asking (scripts)")
     p.set_defaults(func=_cmd_run, clock="realtime")
 

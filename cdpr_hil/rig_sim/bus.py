@@ -52,15 +52,19 @@ def open_bus(
     """A python-can bus; ``interface=None`` takes interface and channel from python-can's own configuration
     (``can.ini``, ``~/.canrc``, ``CAN_INTERFACE``/``CAN_CHANNEL``). Raises :class:`BusOpenError`."""
     if interface is None:
+        # Resolve the configuration first, so the configured interface gets the same checks (a
+        # udp_multicast bus from ~/.canrc must not send onto a real network either).
         try:
-            return can.Bus(channel=channel, **kwargs)
+            config = can.util.load_config(config={"channel": channel} if channel else None)
         except (can.CanInterfaceNotImplementedError, NotImplementedError, ValueError) as exc:
             raise BusOpenError(
                 "no CAN interface given and python-can's configuration (can.ini, ~/.canrc, CAN_INTERFACE) "
                 f"names none that works: {exc}; pass --interface virtual|socketcan|udp_multicast"
             ) from None
-        except (can.CanError, OSError) as exc:
-            raise BusOpenError(f"cannot open the bus python-can's configuration names: {exc}") from None
+        extra = {k: v for k, v in config.items() if k not in ("interface", "channel")}
+        return open_bus(
+            config["interface"], config.get("channel"), allow_lan=allow_lan, **{**extra, **kwargs}
+        )
     channel = channel or DEFAULT_CHANNELS.get(interface)
     where = f"{interface} bus on channel {channel!r}"
     if interface == "socketcan":
