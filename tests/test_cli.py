@@ -6,13 +6,8 @@ import sys
 from pathlib import Path
 
 from cdpr_hil.cli import EXIT_USAGE, main
-from cdpr_hil.config import RigConfig, load_rig
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def test_shipped_rig_file_is_the_default() -> None:
-    assert load_rig(REPO / "cdpr_hil" / "rigs" / "paper.toml") == RigConfig()
 
 
 def test_paper_command_writes_metrics_figures_and_table(tmp_path: Path) -> None:

@@ -6,32 +6,8 @@ import pytest
 
 from cdpr_hil.config import ConfigError, RigConfig, load_rig
 
-PAPER_RIG = """
-[rig]
-mass_kg = 2.0
-winch_radius_m = 0.05
-gravity_mps2 = 9.81
-winches_m = [[-0.5, -0.5, 0.0], [-0.5, 0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0]]
-
-[limits]
-torque_min_nm = 0.0
-torque_max_nm = 10.0
-torque_rate_max_nmps = 20.0
-jerk_max_mps3 = 20.0
-z_min_m = -1.0
-z_max_m = 0.0
-
-[winch]
-inertia_kgm2 = 0.0
-viscous_nms = 0.0
-coulomb_nm = 0.0
-
-[encoder]
-counts_per_rev = 16384
-
-[home]
-position_m = [0.0, 0.0, -0.5]
-"""
+# The shipped rig file writes every key out with the paper's values.
+PAPER_RIG = (Path(__file__).resolve().parents[1] / "cdpr_hil" / "rigs" / "paper.toml").read_text()
 
 
 def write(tmp_path: Path, text: str) -> Path:
