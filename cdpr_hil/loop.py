@@ -382,8 +382,8 @@ class HilLoop:
             if self._stop_requested:
                 raise LoopFault("stop_requested", self._stop_requested)
             self.cycles += 1
-            t_cycle = time.monotonic()
             self._wait_for_cycle()
+            t_cycle = time.monotonic()  # the cycle's actual start: its spacing is the jitter
             state, fb = self._read_estimate()
             t_s = k * self.h
             torque_prev = self.torque
@@ -439,6 +439,8 @@ class HilLoop:
         else:
             self._go(State.STOPPING, "fault")
         pos = self.estimator.position
+        if not np.all(np.isfinite(pos)):
+            pos = np.asarray(self.cfg.home.position_m, dtype=float)
         hold = model.static_tension_distribution(self.cfg, pos).torque_nm
         step = self.cfg.limits.torque_rate_max_nmps * self.h
         cycles = int(np.ceil(np.max(np.abs(hold - self.torque)) / step)) + self.lc.ramp_hold_cycles
