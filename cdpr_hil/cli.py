@@ -223,6 +223,16 @@ def build_parser() -> argparse.ArgumentParser:
     rig_sim.add_arguments(p)
     p.set_defaults(func=rig_sim.run)
 
+    from cdpr_hil import bench, build
+
+    p = sub.add_parser("build", help="compile the real-time solver for the given controllers (cached)")
+    build.add_arguments(p)
+    p.set_defaults(func=build.run)
+
+    p = sub.add_parser("bench", help="IPOPT vs the real-time solver on every paper case (table + JSON)")
+    bench.add_arguments(p)
+    p.set_defaults(func=bench.run)
+
     p = sub.add_parser("replay", help="rebuild telemetry (.rrd) from a recorded CAN log")
     p.add_argument("can_log", type=Path, help="a python-can log (.log, .asc, .blf, ...)")
     p.add_argument("--rrd", type=Path, default=None, help="output (default: the log's name with .rrd)")

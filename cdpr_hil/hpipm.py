@@ -15,12 +15,17 @@ HPIPM gets 0 there and a 0 in its constraint mask.
 Everything (dims, QP, solution, IPM argument and workspace) is allocated once in the constructor; a solve
 only copies NumPy buffers into HPIPM (one ``d_ocp_qp_set_all_rowmaj`` call, or the per-field setters) and
 runs the IPM. The solution's iterate (x, u, slacks, π, λ, t) can be shifted by one stage in place and used
-as HPIPM's warm start (``warm_start=2``, or 1 for the primal part only).
+as HPIPM's warm start (``warm_start=2``, 3 for the iterate as it is, or 1 for the primal part only), and a
+caller can give any solve a primal starting point (:meth:`OcpQpSolver.set_primal_start`). Callers that
+fill the QP in place (generated code writing into the stage buffers) use :meth:`OcpQpSolver.data_view`.
 
-Two properties of this HPIPM build worth knowing (measured in tests/test_hpipm.py, tools/bench_hpipm.py):
-its full warm start lifts every λ and t below 0.1 to 0.1, so it pays near a steady state but not while the
-solution moves (then a cold or primal start is as fast or faster); and it reports status 1 (max_iter) when
-it converges exactly at the last allowed iteration.
+Properties of this HPIPM build worth knowing (measured in tests/test_hpipm.py, tools/bench_hpipm.py and
+tools/bench_nmpc.py): its full warm start (2) lifts every λ and t below 0.1 to 0.1, so it pays near a steady
+state but not while the solution moves; the hot start (3) keeps them (floors ``lam0_min``/``t0_min``,
+1e-9), which on the CDPR's real-time iteration halves the iterations of a primal start; ``speed_abs``
+exits on complementarity alone, which a hot start satisfies at iteration 0; and it reports status 1
+(max_iter) when it converges exactly at the last allowed iteration. Its BLASFEO is the generic (4×4 kernel)
+build: an IPM iteration costs ≈ 3.5 µs per stage at nx = 10, nu = 4 on this project's 2-core machine.
 
 What this module does beyond HPIPM's public API, and how it is guarded:
 
@@ -60,7 +65,7 @@ __all__ = [
 REQUIRED_CASADI_VERSION = "3.8.2"
 
 Mode = Literal["speed_abs", "speed", "balance", "robust"]
-WarmStart = Literal["full", "primal"] | bool
+WarmStart = Literal["full", "primal", "hot"] | bool
 Refresh = Literal["bulk", "fields"]
 
 _MODES: dict[str, int] = {"speed_abs": 0, "speed": 1, "balance": 2, "robust": 3}
@@ -134,13 +139,14 @@ _SIGNATURES: dict[str, tuple[type | None, list[type]]] = {
         f"d_ocp_qp_ipm_arg_set_{n}": (None, [_P, _P])
         for n in (
             "iter_max", "tol_stat", "tol_eq", "tol_ineq", "tol_comp", "mu0", "reg_prim", "warm_start",
-            "ric_alg", "comp_res_exit", "comp_dual_sol_eq",
+            "ric_alg", "comp_res_exit", "comp_dual_sol_eq", "lam0_min", "t0_min",
         )
     },
     "d_ocp_qp_ipm_ws_strsize": (_SZ, []),
     "d_ocp_qp_ipm_ws_memsize": (_SZ, [_P, _P]),
     "d_ocp_qp_ipm_ws_create": (None, [_P, _P, _P, _P]),
     "d_ocp_qp_ipm_solve": (None, [_P, _P, _P, _P]),
+    "d_ocp_qp_ipm_predict": (None, [_P, _P, _P, _P]),
     "d_ocp_qp_ipm_get_status": (None, [_P, _P]),
     "d_ocp_qp_ipm_get_iter": (None, [_P, _P]),
     **{f"d_ocp_qp_ipm_get_max_res_{n}": (None, [_P, _P]) for n in ("stat", "eq", "ineq", "comp")},
@@ -459,8 +465,13 @@ class OcpQpSolver:
         ``True``/``"full"``: after a successful solve the next one starts from the stored iterate
         (HPIPM ``warm_start=2``: x, u, slacks, π, λ, t, with λ and t lifted to ≥ 0.1 by HPIPM); call
         :meth:`shift_warm_start` between MPC steps. ``"primal"``: x, u and slacks only (HPIPM
-        ``warm_start=1``: t from the primal, λ = μ0/t, π = 0). ``False``: always cold. Any non-success
-        status makes the next solve cold. Which one is fastest depends on the problem: benchmark it.
+        ``warm_start=1``: t from the primal, λ = μ0/t, π = 0). ``"hot"``: the whole stored iterate as it
+        is (HPIPM ``warm_start=3``: λ and t only floored at ``lam0_min``/``t0_min``, 1e-9 by default).
+        ``False``: always cold. Any non-success status makes the next solve cold. Which one is fastest
+        depends on the problem: benchmark it. Independently of this, :meth:`set_primal_start` gives the
+        next solve a primal starting point (HPIPM ``warm_start=1``).
+    lam0_min, t0_min:
+        The floors of λ and t in a hot start (``None`` keeps HPIPM's).
     ric_alg:
         ``"square_root"`` (HPIPM's default, needs the Hessian positive definite) or ``"classic"``.
     compute_residuals:
@@ -484,6 +495,8 @@ class OcpQpSolver:
         tol_comp: float | None = None,
         mu0: float | None = None,
         reg_prim: float | None = None,
+        lam0_min: float | None = None,
+        t0_min: float | None = None,
         warm_start: WarmStart = True,
         ric_alg: Literal["square_root", "classic"] = "square_root",
         compute_residuals: bool = True,
@@ -494,8 +507,8 @@ class OcpQpSolver:
             raise ValueError(f"mode must be one of {sorted(_MODES)}, got {mode!r}")
         if refresh not in ("bulk", "fields"):
             raise ValueError(f"refresh must be 'bulk' or 'fields', got {refresh!r}")
-        if warm_start not in (True, False, "full", "primal"):
-            raise ValueError(f"warm_start must be True, False, 'full' or 'primal', got {warm_start!r}")
+        if warm_start not in (True, False, "full", "primal", "hot"):
+            raise ValueError(f"warm_start must be True, False, 'full', 'primal' or 'hot', got {warm_start!r}")
         if ric_alg not in ("square_root", "classic"):
             raise ValueError(f"ric_alg must be 'square_root' or 'classic', got {ric_alg!r}")
         if iter_max is not None and iter_max < 1:
@@ -504,7 +517,7 @@ class OcpQpSolver:
         self.dims = dims
         self.mode = mode
         self.refresh = refresh
-        self._warm_level = {True: 2, "full": 2, "primal": 1, False: 0}[warm_start]
+        self._warm_level = {True: 2, "full": 2, "primal": 1, "hot": 3, False: 0}[warm_start]
         self._compute_residuals = compute_residuals or mode != "speed_abs"
         N = dims.N
         n1 = N + 1
@@ -554,7 +567,7 @@ class OcpQpSolver:
                 getattr(lib, f"d_ocp_qp_ipm_arg_set_{name}")(ctypes.addressof(ctypes.c_int(value)), self._arg)
         dbl_opts = {
             "tol_stat": tol_stat, "tol_eq": tol_eq, "tol_ineq": tol_ineq, "tol_comp": tol_comp,
-            "mu0": mu0, "reg_prim": reg_prim,
+            "mu0": mu0, "reg_prim": reg_prim, "lam0_min": lam0_min, "t0_min": t0_min,
         }  # fmt: skip
         for name, value in dbl_opts.items():
             if value is not None:
@@ -563,6 +576,9 @@ class OcpQpSolver:
                 )
         self._arg_warm = 0
         self._warm_int = ctypes.c_int(0)
+        self._iter_max = int(iter_max) if iter_max is not None else self._default_iter_max(mode)
+        self._arg_iter_max = self._iter_max
+        self._cap_int = ctypes.c_int(0)
 
         self._ws_str = _Memory(lib.d_ocp_qp_ipm_ws_strsize())
         self._ws_mem = _Memory(lib.d_ocp_qp_ipm_ws_memsize(self._dim, self._arg))
@@ -594,6 +610,7 @@ class OcpQpSolver:
         self._mask_dirty: set[str] = set()
         self._maps_valid = False
         self._guess_valid = False
+        self._primal_start = False
         self.stats: SolveStats | None = None
 
         self._set_defaults()
@@ -822,15 +839,25 @@ class OcpQpSolver:
     def cold_start(self) -> None:
         """Make the next solve start from HPIPM's cold initialisation."""
         self._guess_valid = False
+        self._primal_start = False
 
-    def solve(self, *, raise_on_failure: bool = False) -> int:
-        """Solve the QP; return HPIPM's status (0 success, 1 max iter, 2 min step, 3 NaN)."""
+    def solve(self, *, raise_on_failure: bool = False, iter_max: int | None = None) -> int:
+        """Solve the QP; return HPIPM's status (0 success, 1 max iter, 2 min step, 3 NaN).
+
+        ``iter_max`` caps this solve's iterations below the constructor's limit (which sizes nothing here:
+        HPIPM's statistics are bounded separately)."""
         lib = self._lib
+        cap = self._iter_max if iter_max is None else min(int(iter_max), self._iter_max)
+        if cap != self._arg_iter_max:
+            self._cap_int.value = cap
+            lib.d_ocp_qp_ipm_arg_set_iter_max(ctypes.addressof(self._cap_int), self._arg)
+            self._arg_iter_max = cap
         t0 = time.perf_counter()
         if self._dirty or self._mask_dirty:
             self._push()
         t1 = time.perf_counter()
-        warm = self._warm_level if self._guess_valid else 0
+        warm = 1 if self._primal_start else self._warm_level if self._guess_valid else 0
+        self._primal_start = False
         if warm != self._arg_warm:
             self._warm_int.value = warm
             lib.d_ocp_qp_ipm_arg_set_warm_start(ctypes.addressof(self._warm_int), self._arg)
@@ -862,6 +889,51 @@ class OcpQpSolver:
         if status != 0 and raise_on_failure:
             raise HpipmSolveError(self.stats)
         return status
+
+    @staticmethod
+    def _default_iter_max(mode: str) -> int:
+        # HPIPM's presets (d_ocp_qp_ipm_arg_set_default): speed_abs/speed 15, balance 30, robust 100
+        return {"speed_abs": 15, "speed": 15, "balance": 30, "robust": 100}[mode]
+
+    def predict(self) -> SolveStats:
+        """HPIPM's tangential predictor: one Newton step (α = 1) from the last solve's final iterate, on the
+        QP data now in the buffers, with that solve's final factorization (no refactorisation). For data
+        close to the last solve's (a measured x0, a new reference) it is the first-order update of its
+        solution, active set fixed; λ and t may leave the positive orthant, so save and restore the
+        iterate (:meth:`save_iterate`) before the next warm start. The status is not changed."""
+        lib = self._lib
+        t0 = time.perf_counter()
+        if self._dirty or self._mask_dirty:
+            self._push()
+        t1 = time.perf_counter()
+        lib.d_ocp_qp_ipm_predict(self._qp, self._sol, self._arg, self._ws)
+        t2 = time.perf_counter()
+        res = [self._get_dbl(f"d_ocp_qp_ipm_get_max_res_{n}") for n in ("stat", "eq", "ineq", "comp")]
+        prev = self.stats
+        self.stats = SolveStats(
+            status=prev.status if prev else 0,
+            status_name=prev.status_name if prev else STATUS_NAMES[0],
+            iterations=0,
+            res_stat=res[0],
+            res_eq=res[1],
+            res_ineq=res[2],
+            res_comp=res[3],
+            time_s=t2 - t1,
+            refresh_s=t1 - t0,
+            warm_started=True,
+        )
+        return self.stats
+
+    def save_iterate(self) -> tuple[np.ndarray, ...]:
+        """A copy of the stored iterate (ux, π, λ, t), for :meth:`restore_iterate`."""
+        return tuple(a.copy() for a in (self._ux, self._pi, self._lam, self._t))
+
+    def restore_iterate(self, saved: tuple[np.ndarray, ...], valid: bool = True) -> None:
+        """Put back an iterate from :meth:`save_iterate` as the next warm start (``valid``: it was a
+        successful one)."""
+        for dst, src in zip((self._ux, self._pi, self._lam, self._t), saved, strict=True):
+            np.copyto(dst, src)
+        self._guess_valid = valid and self._warm_level > 0
 
     def _get_int(self, fn: str) -> int:
         getattr(self._lib, fn)(self._ws, ctypes.addressof(self._c_int))
@@ -919,10 +991,12 @@ class OcpQpSolver:
             raise ValueError(f"{what} varies over the stages; use the per-stage getter")
         return sizes[0]
 
-    def x_traj(self) -> np.ndarray:
-        """States x_0..x_N, (N+1, nx) (needs equal nx at every stage)."""
-        nx = self._uniform("nx", self.dims.nx)
-        return self._ux[self._x_index].reshape(self.dims.N + 1, nx)
+    def x_traj(self, first: int = 0) -> np.ndarray:
+        """States x_first..x_N, (N+1−first, nx) (needs equal nx at those stages; ``first=1`` when stage 0
+        has no state, e.g. with x0 eliminated)."""
+        nx = self._uniform("nx", self.dims.nx[first:])
+        start = int(sum(self.dims.nx[:first]))
+        return self._ux[self._x_index[start:]].reshape(self.dims.N + 1 - first, nx)
 
     def u_traj(self) -> np.ndarray:
         """Inputs u_0..u_{N-1}, (N, nu)."""
@@ -939,12 +1013,54 @@ class OcpQpSolver:
         self._check_stage(stage, self.dims.N)
         return self._t[self._lam_off[stage] : self._lam_off[stage + 1]].copy()
 
+    # ------------------------------------------------------------------------------- raw data access
+
+    def data_view(self, field: str, stages: range) -> np.ndarray:
+        """A writable (len(stages), *shape) view of a float field's buffer over consecutive equal-shaped
+        stages, for callers that fill the QP in place (e.g. generated code writing straight into it).
+
+        Unlike :meth:`set` nothing is checked: the caller writes finite numbers in HPIPM's layout (row-major
+        blocks, Q and R symmetric) and calls :meth:`touch` before the next solve. Index fields and bounds
+        that may be infinite must go through :meth:`set` (bounds written here keep their current masks).
+        """
+        if field not in _FIELDS or field in _INDEX_FIELDS or field in ("idxs_rev", "ls", "us"):
+            raise ValueError(f"no raw view of field {field!r}")
+        view = self._buf[field].uniform_run(stages)
+        if view is None:
+            raise ValueError(f"field {field}: stages {stages} are not consecutive stages of one shape")
+        return view
+
+    def touch(self, *fields: str) -> None:
+        """Mark fields written through :meth:`data_view` so that the next solve pushes them."""
+        self._dirty.update(fields)
+
+    def set_primal_start(self, x: np.ndarray, u: np.ndarray, first_x_stage: int = 0) -> None:
+        """Start the next solve from this primal point (HPIPM ``warm_start=1``: t from it, λ = μ0/t, π = 0,
+        slacks 0), whatever the warm-start setting; a later success re-enables the configured warm start.
+
+        ``x``: the states of stages ``first_x_stage``..N, (N+1−first_x_stage, nx); ``u``: (N, nu).
+        """
+        d = self.dims
+        start = int(sum(d.nx[:first_x_stage]))
+        xi = self._x_index[start:]
+        if np.size(x) != xi.size or np.size(u) != self._u_index.size:
+            raise ValueError("set_primal_start: x or u does not match the dims")
+        self._ux[:] = 0.0
+        self._ux[xi] = np.asarray(x, dtype=np.float64).ravel()
+        self._ux[self._u_index] = np.asarray(u, dtype=np.float64).ravel()
+        self._primal_start = True
+
     # -------------------------------------------------------------------------------------- warm start
 
     @property
     def has_warm_start(self) -> bool:
         """Whether the next solve will start from the stored iterate."""
         return self._guess_valid
+
+    def accept_iterate(self) -> None:
+        """Keep the last iterate as the next warm start although its status was not 0: for a max_iter
+        status whose residuals show convergence (the quirk above). The caller checked it is finite."""
+        self._guess_valid = self._warm_level > 0
 
     def shift_warm_start(self) -> bool:
         """Shift the stored iterate one stage ahead (stage k takes stage k+1's values; stage N keeps its own).
