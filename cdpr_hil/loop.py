@@ -365,12 +365,11 @@ class HilLoop:
         self._go(State.ARMED, "every winch confirmed ARMED")
 
     def _warm_up(self, state: np.ndarray) -> None:
-        """One solve before arming, so no first-cycle cost (allocation, first factorisation) lands in the
-        first armed cycle; its plan is discarded. In realtime the winches wait on their watchdog meanwhile
-        only while disarmed, which is harmless."""
+        """One solve before arming, so the first-solve cost (allocation, the real-time solver's converged
+        start-up) never lands in an armed cycle: the first armed step starts from this plan, shifted. The
+        winches are disarmed meanwhile, so a slow solve here trips nothing."""
         c = self.controller
         c.step(0.0, state, self.torque)
-        c.reset()
         c.steps = c.failures = c.fallbacks = 0
 
     def _running(self, duration_s: float) -> None:
