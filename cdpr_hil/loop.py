@@ -73,7 +73,7 @@ class LoopFault(RuntimeError):
 @dataclass(frozen=True)
 class LoopConfig:
     clock: str = "lockstep"  # or "realtime"
-    feedback_timeout_s: float | None = None  # None: 1 s in lockstep, 40 % of the period in realtime
+    feedback_timeout_s: float | None = None  # None: 1 s in lockstep, half the period in realtime
     max_missing_cycles: int = 3
     max_consecutive_fallbacks: int = 20
     fk_residual_factor: float = 50.0  # × the quantisation bound
@@ -227,9 +227,10 @@ class HilLoop:
         self._stop_requested: str | None = None
         self._t_start = time.monotonic()
         self._next_deadline = 0.0
-        self._timeout = self.lc.feedback_timeout_s or (1.0 if self.lc.clock == "lockstep" else 0.4 * self.h)
+        self._timeout = self.lc.feedback_timeout_s or (1.0 if self.lc.clock == "lockstep" else 0.5 * self.h)
         self.notes: list[str] = []
         self._drive_states: tuple = ()
+        self._prepare_next = getattr(controller.backend, "prepare_next", None)
 
     # ------------------------------------------------------------------------------------------ helpers
 
@@ -371,6 +372,9 @@ class HilLoop:
         c = self.controller
         c.step(0.0, state, self.torque)
         c.steps = c.failures = c.fallbacks = 0
+        # What the winches sent meanwhile (heartbeats) is handled now, not inside the next deadline.
+        self.winches.poll(0.0)
+        self._next_deadline = 0.0  # restart the cycle clock rather than count the warm-up as misses
 
     def _running(self, duration_s: float) -> None:
         self._go(State.RUNNING, "armed")
@@ -393,6 +397,10 @@ class HilLoop:
             consecutive = consecutive + 1 if fallback else 0
             sent = self._write(cmd.torque_nm, state)
             latency = time.monotonic() - fb.last_frame_s if math.isfinite(fb.last_frame_s) else float("nan")
+            # Split RTI: linearise for the next step now that the command is out, not while the next
+            # measurement waits.
+            if self._prepare_next is not None:
+                self._prepare_next()
             jerk = model.jerk(self.cfg, state[:3], state[3:], cmd.torque_nm, cmd.torque_rate_nmps)
             lg = self.cycle_log
             lg.times_s.append(t_s)
