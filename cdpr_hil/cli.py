@@ -169,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_rig(p)
     p.set_defaults(func=_cmd_paper)
 
-    from cdpr_hil.nmpc import BACKENDS
+    from cdpr_hil.nmpc import BACKENDS, DEFAULT_SOLVER
     from cdpr_hil.ocp import VARIANTS
 
     def fly_arguments(p: argparse.ArgumentParser, interface: str | None, channel: str | None) -> None:
@@ -177,7 +177,12 @@ def build_parser() -> argparse.ArgumentParser:
             "--scenario", default="figure8", help="figure8, circle, point-to-point or a t,x,y,z CSV file"
         )
         p.add_argument("--variant", choices=VARIANTS, default=None, help="controller (default by scenario)")
-        p.add_argument("--solver", choices=list(BACKENDS), default="ipopt", help="solver backend")
+        p.add_argument(
+            "--solver",
+            choices=list(BACKENDS),
+            default=DEFAULT_SOLVER,
+            help="solver backend (default: %(default)s)",
+        )
         p.add_argument("--duration", type=float, default=5.0, help="seconds of flight (default 5)")
         p.add_argument("--horizon", type=int, default=None, help="override the horizon N")
         p.add_argument("--step", type=float, default=None, help="override the control period h (s)")

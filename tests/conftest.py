@@ -24,3 +24,19 @@ def poses(rng: np.random.Generator) -> np.ndarray:
     return np.column_stack(
         [rng.uniform(-0.35, 0.35, count), rng.uniform(-0.35, 0.35, count), rng.uniform(-0.9, -0.15, count)]
     )
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_solver_cache(tmp_path_factory: pytest.TempPathFactory):
+    """Every test (and every subprocess it starts) shares one cache of compiled solver code per run, so
+    each controller is compiled once per test run and never into the user's own cache."""
+    import os
+
+    previous = os.environ.get("CDPR_HIL_CACHE")
+    path = tmp_path_factory.mktemp("cdpr-hil-cache")
+    os.environ["CDPR_HIL_CACHE"] = str(path)
+    yield path
+    if previous is None:
+        os.environ.pop("CDPR_HIL_CACHE", None)
+    else:
+        os.environ["CDPR_HIL_CACHE"] = previous
