@@ -147,7 +147,10 @@ def _as_float(key: str, value: Any) -> float:
     # bool is an int in Python; a rig file saying `mass_kg = true` is a mistake, not 1 kg.
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(key, f"expected a number, got {type(value).__name__} {value!r}")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # a TOML integer beyond a double: tomllib does not enforce 64 bits
+        raise ConfigError(key, f"number out of range: {value}") from None
     if not math.isfinite(value):
         raise ConfigError(key, f"must be finite, got {value}")
     return value

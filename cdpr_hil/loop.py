@@ -81,6 +81,8 @@ class LoopConfig:
     pose_margin_m: float = 0.05  # beyond the height limits (and the winches' footprint) is a fault
     arm_timeout_s: float = 0.5
     check_cycles: int = 5  # consistent readings at home before arming
+    disarm_timeout_s: float = 0.35  # > 3 heartbeats: DISARM is resent until every winch confirms
+    winch_clearance_m: float = 0.01  # an estimate closer than this below the lowest winch is out of bounds
     latch_skew_s: float = 0.002  # realtime only: how far apart in time the winches latch on a SYNC
     ramp_hold_cycles: int = 5
     solve_budget_fraction: float = 0.8  # realtime only: a slower solve is treated as a failure
@@ -230,6 +232,7 @@ class HilLoop:
         self._timeout = self.lc.feedback_timeout_s or (1.0 if self.lc.clock == "lockstep" else 0.5 * self.h)
         self.notes: list[str] = []
         self._drive_states: tuple = ()
+        self._armed = False
         self._prepare_next = getattr(controller.backend, "prepare_next", None)
 
     # ------------------------------------------------------------------------------------------ helpers
@@ -302,8 +305,10 @@ class HilLoop:
         m = self.lc.pose_margin_m
         w = self.cfg.rig.winches_array
         x = state[:3]
+        # Never above the lowest winch, whatever the margin: the geometry breaks down there.
+        z_top = min(lim.z_max_m + m, float(w[:, 2].min()) - self.lc.winch_clearance_m)
         if (
-            not (lim.z_min_m - m <= x[2] <= lim.z_max_m + m)
+            not (lim.z_min_m - m <= x[2] <= z_top)
             or np.any(x[:2] < w[:, :2].min(0) - 4.0)
             or np.any(x[:2] > w[:, :2].max(0) + 4.0)
         ):
@@ -318,6 +323,22 @@ class HilLoop:
                 raise LoopFault(
                     "winch_fault", f"winch {node} reports {h.state.name} (errors 0x{h.errors:04x})"
                 )
+            if self.state == State.RUNNING and h.state is not None and h.state != fp.DriveState.ARMED:
+                raise LoopFault(
+                    "winch_not_armed", f"winch {node} left ARMED in flight: it reports {h.state.name}"
+                )
+            if (
+                self.state == State.HOMING
+                and not self._armed
+                and h.state
+                not in (
+                    None,
+                    fp.DriveState.DISARMED,
+                    fp.DriveState.BOOT,
+                )
+            ):
+                # A predecessor's winches still armed (or someone else's): command nothing.
+                raise LoopFault("winch_not_disarmed", f"winch {node} is {h.state.name} before we armed it")
         return state, fb
 
     def _write(self, torque_nm: np.ndarray, state: np.ndarray) -> np.ndarray:
@@ -335,6 +356,8 @@ class HilLoop:
         home = np.asarray(self.cfg.home.position_m)
         # Several consistent readings at home before anything is armed (a reading can be one SYNC late).
         for _ in range(self.lc.check_cycles):
+            if self._stop_requested:
+                raise LoopFault("stop_requested", self._stop_requested)
             self.cycles += 1
             self._wait_for_cycle()
             state, _ = self._read_estimate()
@@ -345,6 +368,9 @@ class HilLoop:
                 )
         self.estimator.position = state[:3]
         self._warm_up(state)
+        if self._stop_requested:
+            raise LoopFault("stop_requested", self._stop_requested)
+        self._armed = True  # from here on the stop path owns the winches
         # ARM, then this cycle's hold torques: the winches apply commands only once armed, and the
         # watchdog starts at the ARM.
         self.winches.nmt(fp.NmtCode.ARM)
@@ -451,7 +477,8 @@ class HilLoop:
         hold = model.static_tension_distribution(self.cfg, pos).torque_nm
         step = self.cfg.limits.torque_rate_max_nmps * self.h
         cycles = int(np.ceil(np.max(np.abs(hold - self.torque)) / step)) + self.lc.ramp_hold_cycles
-        for _ in range(min(cycles, int(5.0 / self.h))):
+        # Torques only to winches this loop armed: a predecessor's still-armed winches get DISARM alone.
+        for _ in range(min(cycles, int(5.0 / self.h)) if self._armed else 0):
             self.cycles += 1
             self._wait_for_cycle()
             try:
@@ -464,12 +491,28 @@ class HilLoop:
             except Exception as exc:  # noqa: BLE001
                 self.log(f"cdpr-hil: write failed while stopping: {exc}")
             self.torque = target
-        try:
-            self.winches.nmt(fp.NmtCode.DISARM)
-            self.winches.read(self._timeout)  # one more cycle so the disarm is processed (lockstep)
-        except Exception as exc:  # noqa: BLE001
-            self.log(f"cdpr-hil: disarm failed: {exc}")
-        self._go(State.IDLE, "disarmed")
+        # DISARM until every winch's heartbeat confirms it (a lost or rejected DISARM would leave a winch
+        # holding its last torque until its watchdog trips), bounded.
+        confirmed = False
+        for _ in range(max(1, int(round(self.lc.disarm_timeout_s / self.h)))):
+            self.cycles += 1
+            self._wait_for_cycle()
+            try:
+                self.winches.nmt(fp.NmtCode.DISARM)
+                self.winches.read(self._timeout)
+            except Exception as exc:  # noqa: BLE001
+                self.log(f"cdpr-hil: disarm failed: {exc}")
+            states = self.winches.states().values()
+            if all(st in (fp.DriveState.DISARMED, fp.DriveState.FAULT, fp.DriveState.ESTOP) for st in states):
+                confirmed = True
+                break
+        if not confirmed:
+            not_disarmed = {n: (st.name if st else "silent") for n, st in self.winches.states().items()}
+            self.faults.append(
+                {"t_s": self._t(), "name": "disarm_unconfirmed", "detail": f"winch states {not_disarmed}"}
+            )
+            self.log(f"cdpr-hil: FAULT disarm_unconfirmed: winch states {not_disarmed}")
+        self._go(State.IDLE, "disarmed" if confirmed else "disarm unconfirmed")
 
     def run(self, duration_s: float) -> dict:
         """Home, arm, fly ``duration_s``, stop; every exit path goes through the safe stop."""
@@ -504,17 +547,18 @@ class HilLoop:
     def summary(self) -> dict:
         lg = self.cycle_log
         lim = self.cfg.limits
-        n = len(lg.torques)
-        states = np.array(lg.states) if n else np.zeros((0, 6))
-        goals = np.array(lg.goals) if n else np.zeros((0, 3))
-        rates = np.array(lg.rates) if n else np.zeros((0, self.cfg.rig.n_winches))
-        jerks = np.array(lg.jerks) if n else np.zeros((0, 3))
+        # An exception between two appends of one cycle leaves the lists one apart: use whole cycles.
+        n = min(len(v) for v in vars(lg).values())
+        states = np.array(lg.states[:n]) if n else np.zeros((0, 6))
+        goals = np.array(lg.goals[:n]) if n else np.zeros((0, 3))
+        rates = np.array(lg.rates[:n]) if n else np.zeros((0, self.cfg.rig.n_winches))
+        jerks = np.array(lg.jerks[:n]) if n else np.zeros((0, 3))
         tracked = np.asarray(self.controller.ocp.spec.weights.alpha) > 0
         # As closed_loop: the state each command produced (samples 1..) against the goal at that time.
         err = (states[1:, :3] - goals[1:])[:, tracked] if n > 1 else np.zeros((0, 1))
-        periods = np.diff(np.array(lg.period_s)) if n > 1 else np.zeros(0)
+        periods = np.diff(np.array(lg.period_s[:n])) if n > 1 else np.zeros(0)
         jitter = np.abs(periods - self.h)
-        latency = np.array([v for v in lg.latency_s if math.isfinite(v)])
+        latency = np.array([v for v in lg.latency_s[:n] if math.isfinite(v)])
         ok = n > 1
         return {
             "variant": self.controller.ocp.spec.variant,
@@ -531,9 +575,9 @@ class HilLoop:
             },
             "max_abs_torque_rate_nmps": float(np.max(np.abs(rates))) if ok else 0.0,
             "z_m": {"min": float(states[:, 2].min()), "max": float(states[:, 2].max())} if ok else {},
-            "solve_ms": percentiles_ms(np.array(lg.solve_s)),
-            "solver_failures": int(np.sum(~np.array(lg.success, dtype=bool))) if ok else 0,
-            "solver_fallbacks": int(np.sum(np.array(lg.fallback, dtype=bool))) if ok else 0,
+            "solve_ms": percentiles_ms(np.array(lg.solve_s[:n])),
+            "solver_failures": int(np.sum(~np.array(lg.success[:n], dtype=bool))) if ok else 0,
+            "solver_fallbacks": int(np.sum(np.array(lg.fallback[:n], dtype=bool))) if ok else 0,
             "solve_overruns": self.overruns,
             "deadline_misses": self.deadline_misses,
             "cycle_jitter_ms": percentiles_ms(jitter),

@@ -271,6 +271,18 @@ class NmpcController:
             result = SolveResult(guess, False, "non-finite input", 0, 0.0)
         else:
             result = self.backend.solve(s0, goals, guess)
+        if result.success and not (
+            np.all(np.isfinite(result.plan.inputs)) and np.all(np.isfinite(result.plan.states))
+        ):
+            # A backend that says success with a non-finite plan has failed, whatever it says.
+            result = SolveResult(
+                guess,
+                False,
+                f"non-finite plan ({result.status})",
+                result.iterations,
+                result.solve_s,
+                result.qp_s,
+            )
         if result.success:
             self._plan, self._plan_age = result.plan, 0
             rate = result.plan.inputs[0]

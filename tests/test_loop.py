@@ -62,7 +62,8 @@ def test_figure_eight_over_the_bus_tracks_like_the_in_process_loop(cfg: RigConfi
 @pytest.mark.parametrize(
     ("faults", "name"),
     [
-        (FaultConfig(silent_node=SilentNode(node=2, from_s=0.2)), "winch_silent"),
+        # A silent winch cannot confirm the DISARM either: that is named too.
+        (FaultConfig(silent_node=SilentNode(node=2, from_s=0.2)), "winch_silent+disarm_unconfirmed"),
         (FaultConfig(slip=Slip(node=3, offset_m=0.01, at_s=0.2)), "fk_residual"),
         (FaultConfig(jump_encoder=EncoderJump(node=1, counts=2000, at_s=0.2)), "fk_residual"),
     ],
@@ -72,11 +73,12 @@ def test_faults_are_detected_and_end_in_the_safe_state(
 ) -> None:
     log = tmp_path / "ctl.log"
     s = fly(cfg, FAST, FigureEight(), 0.5, RunOptions(can_log=log, faults=faults, signals=False))
-    assert [f["name"] for f in s["faults"]] == [name]
+    assert [f["name"] for f in s["faults"]] == name.split("+")
     # Detected within a few cycles of the fault (0.2 s of rig time, ~0.11 s of which homing and arming).
     assert s["faults"][0]["t_s"] < 0.2 + 0.05
     assert s["final_state"] == "IDLE"
     assert [t["to"] for t in s["transitions"]][-3:] == ["FAULT", "STOPPING", "IDLE"]
+    assert s["transitions"][-1]["why"] == ("disarm unconfirmed" if "disarm" in name else "disarmed")
     assert_bus_torques_within_limits(cfg, log, FAST.step_s)
 
 
