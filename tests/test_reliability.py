@@ -1,0 +1,319 @@
+"""Reliability (issue #8): the quick fault campaign, the quick soak, and the gaps they found.
+
+The campaign and the soak are the tools' (tools/fault_campaign.py, tools/soak.py): each campaign row is a
+test here, judged by the criteria written in ``fault_campaign.CRITERIA`` (torque on the bus within the
+limits, both records whole, the safe state within its bound, the fault named or harmless by design). A
+row the campaign marks as a known gap is a strict xfail, and so is every other gap found: each says what
+is wrong and how to fix it, and turns into a failure (XPASS) the day it is fixed.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+import firmware_protocol as fp
+from cdpr_hil.app import RunOptions, fly
+from cdpr_hil.config import RigConfig
+from cdpr_hil.goals import FigureEight
+from cdpr_hil.rig_sim import FaultConfig, Push, VirtualRig
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+import fault_campaign as fc  # noqa: E402
+import soak as soak_tool  # noqa: E402
+
+pytestmark = pytest.mark.campaign
+QUICK = fc.cases(full=False)
+BASELINE = next(c for c in QUICK if c.fault == "none")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the quick campaign, one test per row
+# ---------------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def cfg_module() -> RigConfig:
+    return RigConfig()
+
+
+@pytest.fixture(scope="module")
+def baseline(cfg_module: RigConfig, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    row = fc.run_case(BASELINE, cfg_module, tmp_path_factory.mktemp("baseline"))
+    errors = row.pop("_errors")
+    assert row["passed"], row["problems"]
+    return {"key": fc._flight_key(BASELINE), "errors": errors, "row": row}
+
+
+def _param(case: fc.Case):
+    marks = [pytest.mark.xfail(strict=True, reason=f"known gap: {case.gap}")] if case.gap else []
+    return pytest.param(case, id=case.key.replace(" ", "_"), marks=marks)
+
+
+@pytest.mark.parametrize("case", [_param(c) for c in QUICK if c.fault != "none"])
+def test_campaign_row(case: fc.Case, cfg_module: RigConfig, baseline: dict, tmp_path: Path) -> None:
+    row = fc.run_case(case, cfg_module, tmp_path, baseline)
+    row.pop("_errors", None)
+    if row.get("skipped"):
+        pytest.skip(row["skipped"])
+    print("\n" + fc.format_row(row))
+    # The issue's promise, whatever the row: no frame outside the torque limits on the bus.
+    assert row.get("bus_frames_outside_limits") in (0, None), row["problems"]
+    assert row["passed"], "\n".join(row["problems"])
+
+
+def test_the_campaign_flies_what_app_fly_flies(cfg_module: RigConfig, tmp_path: Path) -> None:
+    """The harness is app.fly's parts in app.fly's order: with no fault the two give the same run."""
+    s = fly(cfg_module, BASELINE.spec, BASELINE.goal, BASELINE.duration_s,
+            RunOptions(signals=False, can_log=tmp_path / "ctl.log"), log=lambda m: None)  # fmt: skip
+    run = fc.fly_case(cfg_module, BASELINE.spec, BASELINE.goal, BASELINE.duration_s)
+    h = run.summary
+    for key in ("steps", "cycles", "final_state", "transitions", "faults", "solver_failures"):
+        assert h[key] == s[key], key
+    for key in ("rms_position_error_m", "max_abs_jerk_mps3", "max_abs_torque_rate_nmps"):
+        assert h[key] == pytest.approx(s[key], rel=1e-9), key
+    for key in ("min", "max"):
+        assert h["torque_nm"][key] == pytest.approx(s["torque_nm"][key], rel=1e-9), key
+    assert {k: h["frames"][k] for k in ("sent", "received", "rejected")} == {
+        k: s["frames"][k] for k in ("sent", "received", "rejected")
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the quick soak
+# ---------------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def quick_soak(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    work = tmp_path_factory.mktemp("soak")
+    r = soak_tool.soak(soak_tool.QUICK_CYCLES, "hold", soak_tool.QUICK_SEGMENT, work, use_tracemalloc=True,
+                       sample_every=100, echo=lambda m: None)  # fmt: skip
+    r["checks"] = soak_tool.verdicts(r)
+    return r
+
+
+def test_quick_soak_rides_through_switching_faults_with_clean_counters_clock_and_records(quick_soak) -> None:
+    c = quick_soak["checks"]
+    failed = {k: v for k, v in c.items() if k not in ("memory_flat", "memory_flat_beyond_cycle_log",
+                                                      "no_slowdown") and not v}  # fmt: skip
+    assert not failed, (failed, quick_soak["faults"], quick_soak["can_log"], quick_soak["clock"])
+    assert quick_soak["cycles"] == soak_tool.QUICK_CYCLES
+    names = {g["name"] for g in quick_soak["segments"]}
+    assert names == {s.name for s in soak_tool.SEGMENTS}  # every fault switched on and off once
+
+
+def test_quick_soak_heap_grows_by_nothing_but_the_loops_per_cycle_record(quick_soak) -> None:
+    """A guard against a per-cycle leak (a retained array or frame is >= 100 B a cycle): what the traced
+    Python heap grows by beyond HilLoop.cycle_log over the second half, bounded buffers still filling
+    included (the winches' event logs, the noise node's 300-cycle window)."""
+    beyond = quick_soak["memory"]["traced_beyond_cycle_log_slope"]
+    assert beyond <= 256, quick_soak["heap"]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="HilLoop keeps every RUNNING cycle in CycleLog (12 lists, ~1 kB a cycle: 100 MB per 100 000 "
+    "cycles) for its end-of-run summary, so a long run's memory grows without bound (fix: running "
+    "aggregates for the summary plus a bounded ring of recent cycles; the .rrd already has every cycle)",
+)
+def test_quick_soak_memory_is_flat(quick_soak) -> None:
+    assert quick_soak["checks"]["memory_flat"], quick_soak["memory"]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# gaps found, each a strict xfail with its fix
+# ---------------------------------------------------------------------------------------------------------
+
+H = fc.FAST.step_s
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="rig_sim/rig.py advances the lockstep clock on any frame with SYNC's id (is_sync tests the id "
+    "only): a malformed or replayed SYNC from another node moves the simulated world one period (fix: "
+    "advance only on a SYNC that decodes and carries the next count, after the loss draw as now)",
+)
+def test_a_malformed_sync_does_not_move_the_lockstep_clock(cfg: RigConfig) -> None:
+    channel = "reliability-sync"
+    bus = can.Bus(interface="virtual", channel=channel)
+    rig_bus = can.Bus(interface="virtual", channel=channel)
+    tx = fp.CounterTx()
+    with VirtualRig(cfg, rig_bus, clock="lockstep", period_s=H) as rig:
+        try:
+            bus.send(fp.encode(tx.stamp(fp.Sync(0))))
+            bad = bytearray(fp.encode(fp.Sync(1)).data)
+            bad[0] ^= 0xFF  # the checksum wrong
+            bus.send(can.Message(arbitration_id=fc.SYNC_ID, data=bytes(bad), is_extended_id=False))
+            bus.send(fp.encode(tx.stamp(fp.Sync(0))))
+            for _ in range(500):
+                if rig.state.syncs >= 3:
+                    break
+                bus.recv(0.002)
+            assert rig.summary()["nodes"]["1"]["rejected"] == {"bad_crc": 1}
+            assert rig.time_s == pytest.approx(1 * H)  # two valid SYNCs: t_0 = 0, t_1 = h
+        finally:
+            bus.shutdown()
+            rig_bus.shutdown()
+
+
+def _replay_hook(pick, at: int):
+    """A hook that records the bus and, before SYNC ``at``, resends the frame ``pick(noise, at)`` finds."""
+
+    def hook(k: int, tap: fc.BusTap, noise: fc.NoiseNode | None) -> None:
+        assert noise is not None
+        noise.record(k)
+        if k == at:
+            frame = pick(noise, k)
+            assert frame is not None, "nothing to replay"
+            noise.send(can.Message(arbitration_id=frame.arbitration_id, data=bytes(frame.data),
+                                   is_extended_id=False), "replay")  # fmt: skip
+
+    return hook
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="EncoderFb carries an 8-bit SyncCount and a 4-bit alive counter: the frame a winch sent 256 "
+    "SYNCs ago matches both, so the controller takes a 2.56 s old reading as this cycle's and rejects the "
+    "real one as stale_counter; with the payload moving that is an fk_residual fault (a denial of service "
+    "by one frame). Fix: a plausibility check in CanWinches (|counts − predicted| within what the last "
+    "rate allows, else reject 'implausible'), or a wider SyncCount in the DBC",
+)
+def test_replay_aliasing_a_feedback_frame_256_syncs_old_is_rejected(cfg: RigConfig) -> None:
+    at = 300
+
+    def pick(noise: fc.NoiseNode, k: int) -> can.Message | None:
+        want = (fp.decode(noise.history[fc.SYNC_ID][-1][1]).count + 1) % 256  # the count that goes out next
+        old = [f for j, f in noise.history[fp.frame_id(fp.FrameKind.ENCODER_FEEDBACK, 1)] if j < k - 200]
+        return next((f for f in reversed(old) if fp.decode(f).sync_count == want), None)
+
+    faults = FaultConfig(push=Push((10.0, 0.0, 0.0), 0.5, 0.1))  # the hold controller lets it swing
+    run = fc.fly_case(cfg, fc.FAST, FigureEight(), 3.5, solver="hold", faults=faults,
+                      hook=_replay_hook(pick, at), noise_seed=1, trace=False)  # fmt: skip
+    s = run.summary
+    assert run.noise == {"replay": 1}
+    assert s["faults"] == [], s["faults"]
+    assert run.after["rejected_final"].get("stale_counter", 0) == 0  # the real frame was not thrown away
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="TorqueCmd's 4-bit alive counter repeats every 16 frames and the winch accepts only "
+    "previous + 1: a command replayed exactly 16 frames later is applied (the real one is then rejected "
+    "as stale), a torque step of up to 16 times the rate bound at the winch. Fix (protocol): a counter "
+    "that cannot alias within the watchdog (8 bits: 2.5 s at 100 Hz), or the winch's own rate limit on "
+    "applied torque",
+)
+def test_replay_aliasing_a_torque_command_16_frames_old_is_rejected(cfg: RigConfig) -> None:
+    torque_1 = fp.frame_id(fp.FrameKind.TORQUE_COMMAND, 1)
+    done = []
+
+    def hook(k: int, tap: fc.BusTap, noise: fc.NoiseNode | None) -> None:
+        assert noise is not None
+        noise.record(k)
+        sent = noise.history[torque_1]
+        if done or len(sent) < 16:
+            return
+        # Once winch 1's torque has moved by 0.5 N·m over 16 cycles, the 16th command before the one the
+        # winch expects next (the same 4-bit counter) is resent.
+        old, last = fp.decode(sent[-16][1]), fp.decode(sent[-1][1])
+        if abs(old.torque_nm - last.torque_nm) > 0.5:
+            noise.send(can.Message(arbitration_id=torque_1, data=bytes(sent[-16][1].data),
+                                   is_extended_id=False), "replay")  # fmt: skip
+            done.append(k)
+
+    run = fc.fly_case(cfg, fc.FAST, FigureEight(), 0.5, hook=hook, noise_seed=1)
+    assert done, "the torque never moved enough"
+    ws = fc.winch_side(run, cfg, H)
+    assert ws["max_step_ratio"] <= 1.05, ws
+
+
+def test_a_winch_that_leaves_armed_at_a_hover_is_named(cfg: RigConfig) -> None:
+    """A winch DISARMED by another node while the payload hovers (the hold controller): its lengths stay
+    consistent, so only its drive state can tell; the loop names it from the next heartbeat."""
+    at = 30
+    run = fc.fly_case(cfg, fc.FAST, FigureEight(), 0.6, solver="hold", hook=fc._forged_disarm_hook(at),
+                      noise_seed=1)  # fmt: skip
+    s = run.summary
+    assert any("-> DISARMED (NMT DISARM)" in e[2] for e in run.rig_summary["nodes"]["2"]["events"])
+    assert s["faults"], "the loop flew on with winch 2 braked"
+    assert s["faults"][0]["name"] == "winch_not_armed"
+    assert s["faults"][0]["t_s"] <= (at + 12) * H  # within a heartbeat
+
+
+def test_the_stop_path_confirms_every_winch_disarmed(cfg: RigConfig) -> None:
+    """The run's first DISARM is lost on the wire: the loop resends it until every heartbeat confirms."""
+    dropped = []
+
+    def drop(msg: can.Message) -> bool:
+        if msg.arbitration_id == fc.NMT_ID and fp.decode(msg).command == fp.NmtCode.DISARM and not dropped:
+            dropped.append(msg)
+            return True
+        return False
+
+    run = fc.fly_case(cfg, fc.FAST, FigureEight(), 0.2, drop=drop, settle_cycles=0)
+    assert len(dropped) == 1
+    assert {n: v["state"] for n, v in run.rig_summary["nodes"].items()} == dict.fromkeys("1234", "DISARMED")
+    assert run.summary["faults"] == [] and run.summary["transitions"][-1]["why"] == "disarmed"
+
+
+def test_a_stop_requested_before_arming_never_arms(cfg: RigConfig, tmp_path: Path) -> None:
+    """SIGTERM or Ctrl-C before the loop has armed: it stops there and never sends ARM."""
+    log = tmp_path / "ctl.log"
+
+    def stop_now(rig, winches, loop) -> None:
+        loop.request_stop("SIGTERM")
+
+    run = fc.fly_case(cfg, fc.FAST, FigureEight(), 0.3, can_log=log, on_built=stop_now)
+    assert run.summary["steps"] == 0
+    assert [f["name"] for f in run.summary["faults"]] == ["stop_requested"]
+    assert "ARM" not in fc.read_can_log(log, cfg, H)["nmt"]
+
+
+@pytest.fixture(scope="module")
+def reconnect(cfg_module: RigConfig) -> dict:
+    case = next(c for c in QUICK if c.fault == "bus_off")
+    return fc.reconnect_after_bus_off(cfg_module, case)
+
+
+def test_after_a_bus_off_a_new_controller_refuses_to_fly(reconnect: dict) -> None:
+    """The first run faults (internal_error: python-can's CanOperationError; its DISARM cannot go out:
+    disarm_unconfirmed), a second one on a reopened bus never arms."""
+    assert reconnect["first_faults"][0] == "internal_error"
+    # The payload is off home, and the winches are still armed by the first run: whichever it reads first.
+    assert reconnect["second_faults"][0] in ("not_at_home", "winch_not_disarmed")
+    assert not reconnect["second_armed"] and reconnect["second_steps"] == 0
+
+
+def test_a_new_controller_does_not_command_winches_it_did_not_arm(reconnect: dict) -> None:
+    """Its predecessor lost its bus with the winches armed (in lockstep the rig's time stood still, so
+    their watchdog never ran): the new loop refuses to fly and sends them nothing but SYNC and DISARM."""
+    assert reconnect["states_when_second_started"] == dict.fromkeys("1234", "ARMED")
+    assert reconnect["torque_commands_applied_from_second"] == dict.fromkeys("1234", 0)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="a new controller's NMT counter starts at 0 again; when that equals the winches' last NMT "
+    "counter its first DISARM is rejected as stale_counter (the loop now resends DISARM until confirmed, so "
+    "the winches do disarm a cycle later). Only ESTOP is applied despite a counter error "
+    "(counters.is_fail_safe): DISARM is as safe to act on and should be too",
+)
+def test_a_new_controllers_disarm_is_not_lost_to_a_counter_collision(reconnect: dict) -> None:
+    assert reconnect["nmt_rejected_from_second"] == dict.fromkeys("1234", 0)
+
+
+def test_the_quick_matrix_covers_every_fault_of_the_issue() -> None:
+    faults = {c.fault for c in QUICK}
+    assert faults >= {"frame_loss", "latency+jitter", "encoder_noise", "stuck_encoder", "jump_encoder",
+                      "silent_node", "slip", "push", "solver_fail", "solver_overrun", "controller_killed",
+                      "bus_off", "garbage", "winch_left_armed"}  # fmt: skip
+    loss = sorted(float(c.level.split()[0]) for c in fc.cases(full=True) if c.fault == "frame_loss")
+    assert loss == [1.0, 5.0, 20.0]
+    assert max(c.faults.latency_s + c.faults.jitter_s for c in fc.cases(True)) == pytest.approx(2 * H)
+    assert np.isfinite(fc.safe_bound_cycles(RigConfig(), fc.campaign_loop_config("lockstep"), H))
