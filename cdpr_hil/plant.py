@@ -121,10 +121,10 @@ class _Geometry:
 
 def _geometry(winches_m: np.ndarray, position_m: np.ndarray, velocity_mps: np.ndarray) -> _Geometry:
     d = winches_m - position_m
-    length = np.linalg.norm(d, axis=1)
+    length = np.sqrt(np.einsum("ij,ij->i", d, d))
     unit = d / length[:, None]
     uv = unit @ velocity_mps
-    return _Geometry(length, unit, -uv, (velocity_mps @ velocity_mps - uv**2) / length)
+    return _Geometry(length, unit, -uv, (velocity_mps @ velocity_mps - uv * uv) / length)
 
 
 @dataclass
@@ -148,6 +148,7 @@ class Plant:
         self._r = cfg.rig.winch_radius_m
         self._g = np.array([0.0, 0.0, cfg.rig.mass_kg * cfg.rig.gravity_mps2])
         self._j = cfg.winch.inertia_kgm2 / self._r**2
+        self._m_eye = self._m * np.eye(3)
         self._visc = cfg.winch.viscous_nms / self._r**2
         self._coul = cfg.winch.coulomb_nm / self._r
         self._k = self.pcfg.brake_stiffness_npm
@@ -221,40 +222,47 @@ class Plant:
         p, v = z[:3], z[3:6]
         ldr = z[6 + n :]
         geo = _geometry(self._w, p, v)
-        tension = np.zeros(n)
-
-        stretch = geo.length_m - modes.slip_m - modes.lock_m
-        taut_braked = modes.braked & (stretch > 0.0)
-        spring = self._k * stretch + self._c * geo.rate_mps
-        tension[taut_braked] = np.maximum(spring[taut_braked], 0.0)
-
         driven = ~modes.braked
         drive = torque_nm / self._r
         friction = self._friction_n(geo.rate_mps)
-        coupled = np.zeros(n, dtype=bool)
+
+        # Braked drums: the one-sided spring (zero where slack or not braked).
+        stretch = geo.length_m - modes.slip_m - modes.lock_m
+        taut_braked = modes.braked & (stretch > 0.0)
+        spring = np.maximum(self._k * stretch + self._c * geo.rate_mps, 0.0)
+        tension = np.where(taut_braked, spring, 0.0)
         if self._j == 0.0:
-            tension[driven] = np.maximum(drive[driven] + friction[driven], 0.0)
+            coupled = np.zeros(n, dtype=bool)
+            tension = np.where(driven, np.maximum(drive + friction, 0.0), tension)
         else:
             coupled = driven & ~modes.free
 
         force = geo.unit.T @ tension - self._g + force_n
         accel = force / self._m
-        while coupled.any():
-            u = geo.unit[coupled]
-            mass = self._m * np.eye(3) + self._j * (u.T @ u)
-            rhs = force + u.T @ (drive[coupled] + self._j * geo.kappa_mps2[coupled] + friction[coupled])
-            accel = np.linalg.solve(mass, rhs)
-            t = drive[coupled] + self._j * (geo.kappa_mps2[coupled] - u @ accel) + friction[coupled]
-            if t.min() >= 0.0:
-                tension[coupled] = t
-                break
-            coupled[np.flatnonzero(coupled)[int(np.argmin(t))]] = False
+        if coupled.any():
+            # The coupled drum/payload system; a cable whose tension comes out negative goes slack (the
+            # most negative first) and the system is solved again.
+            base = drive + self._j * geo.kappa_mps2 + friction
+            while True:
+                u = geo.unit[coupled]
+                mass = self._m_eye + self._j * (u.T @ u)
+                accel = np.linalg.solve(mass, force + u.T @ base[coupled])
+                t = base[coupled] - self._j * (u @ accel)
+                if t.min() >= 0.0:
+                    tension[coupled] = t
+                    break
+                coupled[np.flatnonzero(coupled)[int(np.argmin(t))]] = False
+                if not coupled.any():
+                    accel = force / self._m
+                    break
 
         cable_accel = geo.kappa_mps2 - geo.unit @ accel
-        drum_accel = np.where(taut_braked | (driven & (coupled | (self._j == 0.0))), cable_accel, 0.0)
-        spinning = driven & ~coupled if self._j > 0.0 else np.zeros(n, dtype=bool)
-        if spinning.any():
-            drum_accel[spinning] = -(drive[spinning] + self._friction_n(ldr)[spinning]) / self._j
+        follows = taut_braked | (driven & coupled) if self._j > 0.0 else taut_braked | driven
+        drum_accel = np.where(follows, cable_accel, 0.0)
+        if self._j > 0.0:
+            spinning = driven & ~coupled
+            if spinning.any():
+                drum_accel[spinning] = -(drive[spinning] + self._friction_n(ldr)[spinning]) / self._j
         dz = np.concatenate([v, accel, ldr, drum_accel])
         slack = ~(taut_braked | coupled | (driven & (tension > 0.0)))
         return dz, tension, slack

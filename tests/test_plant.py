@@ -126,6 +126,20 @@ def test_a_cable_that_is_paid_out_goes_slack_and_carries_no_tension(cfg: RigConf
     np.testing.assert_allclose(snap.drum_m, cable_lengths(rig.rig.winches_array, snap.position_m), atol=1e-9)
 
 
+def test_a_payload_thrown_upward_flies_free_of_every_cable(cfg: RigConfig) -> None:
+    """A push up stronger than the drums (with inertia) can follow: every cable goes slack, and the
+    payload's acceleration is the push and gravity alone (no pull from a cable that has just let go).
+    A massless drum follows any motion, so its cable keeps τ/r: that case is the paper's model."""
+    rig = _with_winch(cfg, inertia_kgm2=5e-4)
+    plant = _released(rig)
+    _, hover = hover_start(rig)
+    m, g = rig.rig.mass_kg, rig.rig.gravity_mps2
+    push = np.array([0.0, 0.0, 20.0 * m * g])
+    accel = plant.acceleration_mps2(hover, push)
+    np.testing.assert_allclose(accel, push / m - [0.0, 0.0, g], atol=1e-9)
+    assert np.all(plant.tension_n(hover, push) == 0.0)
+
+
 def test_a_new_plant_hangs_still_at_home_on_its_brakes(cfg: RigConfig) -> None:
     plant = Plant(cfg)
     assert plant.braked.all()
