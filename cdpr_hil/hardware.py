@@ -45,7 +45,14 @@ class CanWinches:
     """The rig's winches on a python-can bus, speaking ``firmware_protocol``.
 
     Frame outcomes are counted in ``frames``: ``sent``, ``received``, ``rejected`` (by reason in
-    ``rejected_by_reason``), ``stale`` (feedback for another SYNC), ``foreign`` (ids that are not ours).
+    ``rejected_by_reason``), ``stale`` (a late answer to an earlier SYNC: valid, not used), ``foreign``
+    (ids that are not ours).
+
+    EncoderFb has no alive counter of its own: its SyncCount (the SYNC's count mod 4096) is checked
+    against the SYNC it answers (:meth:`_check_feedback`). A frame is used only if it answers the SYNC
+    just sent; one no newer than the last this winch sent (a repeated frame, a replay: the 8-bit
+    alias of 256 SYNCs ago included) is ``stale_counter``, one answering a SYNC not sent yet
+    ``skipped_counter``; both are rejected and leave the winch's reference as it was.
     """
 
     def __init__(self, cfg: RigConfig, bus: can.BusABC, can_log: str | Path | None = None) -> None:
@@ -57,10 +64,13 @@ class CanWinches:
                 f"the protocol has ids for {fp.MAX_NODES} winches, the rig has {len(self.nodes)}"
             )
         self._tx = fp.CounterTx()
-        # Up to 3 lost frames between two accepted ones are tolerated: a loss already shows as missing
-        # feedback; the counter is there to catch a repeated (stuck or replayed) frame.
+        # Status and Emcy: up to 3 lost frames between two accepted ones are tolerated (a lost heartbeat
+        # shows as a late one); the counter is there to catch a repeated (stuck or replayed) frame.
         self._rx = fp.Receiver(max_delta=4)
         self._sync_count = 0
+        self._last_sync_sent: int | None = None  # its count mod FEEDBACK_SYNC_COUNT_MODULUS
+        self._feedback_last: dict[int, int] = {}  # node -> SyncCount of its last frame taken
+        self._feedback_ids = {fp.frame_id(fp.FrameKind.ENCODER_FEEDBACK, node) for node in self.nodes}
         self._our_ids = {
             fp.frame_id(kind, node)
             for node in self.nodes
@@ -122,35 +132,59 @@ class CanWinches:
             self._logger.on_message_received(frame)
         self.frames["received"] += 1
         try:
-            msg = self._rx.receive(frame)
+            if frame.arbitration_id in self._feedback_ids:
+                msg = fp.decode(frame)
+                assert isinstance(msg, fp.EncoderFeedback)
+                current = self._check_feedback(msg, want_sync, fb)
+            else:
+                msg = self._rx.receive(frame)
         except fp.ProtocolError as exc:
             self.frames["rejected"] += 1
             self.rejected_by_reason[str(exc.reason)] += 1
             return
         now = time.monotonic()
         if isinstance(msg, fp.EncoderFeedback):
-            if fb is None or msg.sync_count != want_sync:
+            if not current:
                 self.frames["stale"] += 1
                 return
+            assert fb is not None
             fb.position_counts[msg.node] = msg.position_counts
             fb.velocity_counts_per_s[msg.node] = msg.velocity_counts_per_s
             fb.last_frame_s = now
         elif isinstance(msg, fp.Status):
             h = self.health[msg.node]
             if msg.state == fp.DriveState.BOOT:
-                # A restarted winch starts its counters again.
-                for kind in (fp.FrameKind.ENCODER_FEEDBACK, fp.FrameKind.STATUS, fp.FrameKind.EMERGENCY):
+                # A restarted winch starts its counters again (EncoderFb's is our SYNC count: it goes on).
+                for kind in (fp.FrameKind.STATUS, fp.FrameKind.EMERGENCY):
                     self._rx.counters.reset(fp.frame_id(kind, msg.node))
             h.state, h.errors, h.last_status_s = msg.state, int(msg.errors), now
             h.measured_torque_nm = msg.torque_nm
         elif isinstance(msg, fp.Emergency):
             self.emergencies.append(msg)
 
+    def _check_feedback(self, msg: fp.EncoderFeedback, want_sync: int | None, fb: Feedback | None) -> bool:
+        """True if ``msg`` answers the SYNC just sent (``want_sync``, while ``fb`` collects it), False for a
+        late answer to an earlier SYNC; raises ProtocolError for a frame no newer than the last one this
+        winch sent (stale_counter) or one answering a SYNC not sent (skipped_counter)."""
+        modulus = fp.FEEDBACK_SYNC_COUNT_MODULUS
+        fid = fp.frame_id(fp.FrameKind.ENCODER_FEEDBACK, msg.node)
+        count = msg.sync_count
+        last = self._feedback_last.get(msg.node)
+        if last is not None and not 0 < (count - last) % modulus < modulus // 2:
+            raise fp.ProtocolError(fp.Reason.STALE_COUNTER, fid, f"SyncCount {count}, last taken {last}")
+        sent = self._last_sync_sent
+        if sent is None or 0 < (count - sent) % modulus < modulus // 2:
+            detail = f"SyncCount {count}, last SYNC sent {sent}"
+            raise fp.ProtocolError(fp.Reason.SKIPPED_COUNTER, fid, detail)
+        self._feedback_last[msg.node] = count
+        return fb is not None and want_sync is not None and count == want_sync % modulus
+
     def read(self, timeout_s: float) -> Feedback:
         """Send SYNC and collect every winch's feedback for it, until all answered or ``timeout_s``."""
         count = self._sync_count
-        self._sync_count = (count + 1) % 256
+        self._sync_count = (count + 1) % fp.SYNC_COUNT_MODULUS
         self._send(fp.Sync(count=count))
+        self._last_sync_sent = count % fp.FEEDBACK_SYNC_COUNT_MODULUS
         fb = Feedback(sync_count=count)
         deadline = time.monotonic() + timeout_s
         while len(fb.position_counts) < len(self.nodes):

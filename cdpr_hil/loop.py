@@ -22,23 +22,25 @@ ramps the torques there within the rate limit, then disarms (the winches brake).
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import gc
 import math
 import os
 import signal
+import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 import firmware_protocol as fp
 from cdpr_hil import kinematics as kin
 from cdpr_hil import model
-from cdpr_hil.closed_loop import percentiles_ms
 from cdpr_hil.config import RigConfig
 from cdpr_hil.hardware import CanWinches, Feedback
 from cdpr_hil.nmpc import NmpcController
+from cdpr_hil.stats import LogHistogram
 from cdpr_hil.telemetry import CycleRecord, NullSink
 
 
@@ -88,48 +90,121 @@ class LoopConfig:
     solve_budget_fraction: float = 0.8  # realtime only: a slower solve is treated as a failure
     busy_wait_s: float = 0.0005
     realtime_priority: bool = True
+    # Realtime only: how long another thread (an in-process rig, telemetry) may hold the interpreter lock
+    # before it must hand it over; Python's 5 ms default is half a control period.
+    switch_interval_s: float = 0.0005
+
+
+class RunStats:
+    """Running aggregates of the RUNNING cycles: what the summary needs, in memory that does not grow.
+
+    One :meth:`add` per cycle updates everything at once, so an exception inside a cycle leaves whole
+    cycles only. Percentiles come from :class:`~cdpr_hil.stats.LogHistogram` (within 0.1 %); the `.rrd`
+    and the CAN log keep every cycle.
+    """
+
+    def __init__(self, step_s: float, tracked_axes: np.ndarray) -> None:
+        self.step_s = step_s
+        self.tracked = np.asarray(tracked_axes, dtype=bool)
+        self.steps = 0
+        self.sq_error_sum = 0.0  # samples 1.. (as closed_loop: the state a command produced vs its goal)
+        self.max_abs_jerk = 0.0
+        self.max_abs_rate = 0.0
+        self.z_min = math.inf
+        self.z_max = -math.inf
+        self.failures = 0
+        self.fallbacks = 0
+        self.solve = LogHistogram()
+        self.jitter = LogHistogram()
+        self.latency = LogHistogram()
+        self._last_start_s: float | None = None
+
+    def add(
+        self,
+        state: np.ndarray,
+        goal: np.ndarray,
+        rate_nmps: np.ndarray,
+        jerk_mps3: np.ndarray,
+        solve_s: float,
+        success: bool,
+        fallback: bool,
+        latency_s: float,
+        start_s: float,
+    ) -> None:
+        if self.steps > 0:
+            err = (state[:3] - goal)[self.tracked]
+            self.sq_error_sum += float(err @ err)
+        self.max_abs_jerk = max(self.max_abs_jerk, float(np.max(np.abs(jerk_mps3))))
+        self.max_abs_rate = max(self.max_abs_rate, float(np.max(np.abs(rate_nmps))))
+        self.z_min = min(self.z_min, float(state[2]))
+        self.z_max = max(self.z_max, float(state[2]))
+        self.failures += int(not success)
+        self.fallbacks += int(fallback)
+        self.solve.add(solve_s)
+        self.latency.add(latency_s)
+        if self._last_start_s is not None:
+            self.jitter.add(abs(start_s - self._last_start_s - self.step_s))
+        self._last_start_s = start_s
+        self.steps += 1
+
+    @property
+    def rms_position_error_m(self) -> float:
+        return math.sqrt(self.sq_error_sum / (self.steps - 1)) if self.steps > 1 else float("nan")
 
 
 @dataclass
-class CycleLog:
-    """What the summary and the tests need of every RUNNING cycle."""
+class RealtimeSettings:
+    """What :func:`enable_realtime` changed, so that :meth:`restore` can put it back."""
 
-    times_s: list[float] = field(default_factory=list)
-    states: list[np.ndarray] = field(default_factory=list)  # estimated [x, v]
-    goals: list[np.ndarray] = field(default_factory=list)
-    torques: list[np.ndarray] = field(default_factory=list)
-    rates: list[np.ndarray] = field(default_factory=list)
-    jerks: list[np.ndarray] = field(default_factory=list)
-    solve_s: list[float] = field(default_factory=list)
-    success: list[bool] = field(default_factory=list)
-    fallback: list[bool] = field(default_factory=list)
-    iterations: list[int] = field(default_factory=list)
-    latency_s: list[float] = field(default_factory=list)
-    period_s: list[float] = field(default_factory=list)
+    notes: list[str]
+    policy: tuple[int, int] | None = None  # the calling thread's (policy, priority) before
+    affinity: set[int] | None = None
+    locked: bool = False
+
+    def restore(self) -> None:
+        """Undo it: a library caller's process (tests, the campaign, a notebook) must not stay SCHED_FIFO,
+        pinned and locked after a run — its later children would inherit the priority."""
+        if self.policy is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, self.policy[0], os.sched_param(self.policy[1]))
+        if self.affinity is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(0, self.affinity)
+        if self.locked:
+            import ctypes
+
+            ctypes.CDLL(None).munlockall()
+        self.policy, self.affinity, self.locked = None, None, False
 
 
-def enable_realtime() -> list[str]:
-    """SCHED_FIFO, mlockall and CPU affinity where permitted; returns what could not be done."""
-    notes = []
+def enable_realtime() -> RealtimeSettings:
+    """SCHED_FIFO and CPU affinity for the calling thread, mlockall for the process, where permitted;
+    ``notes`` says what could not be done."""
+    rt = RealtimeSettings(notes=[])
     try:
+        before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        rt.policy = before
     except (AttributeError, PermissionError, OSError) as exc:
-        notes.append(f"SCHED_FIFO not available ({exc})")
+        rt.notes.append(f"SCHED_FIFO not available ({exc})")
     try:
         import ctypes
 
         libc = ctypes.CDLL(None, use_errno=True)
         if libc.mlockall(3) != 0:  # MCL_CURRENT | MCL_FUTURE
-            notes.append(f"mlockall failed (errno {ctypes.get_errno()})")
+            rt.notes.append(f"mlockall failed (errno {ctypes.get_errno()})")
+        else:
+            rt.locked = True
     except OSError as exc:
-        notes.append(f"mlockall not available ({exc})")
+        rt.notes.append(f"mlockall not available ({exc})")
     try:
         cpus = sorted(os.sched_getaffinity(0))
         if len(cpus) > 1:
             os.sched_setaffinity(0, {cpus[-1]})
+            rt.affinity = set(cpus)
     except (AttributeError, OSError) as exc:
-        notes.append(f"CPU affinity not set ({exc})")
-    return notes
+        rt.notes.append(f"CPU affinity not set ({exc})")
+    return rt
 
 
 class Estimator:
@@ -222,7 +297,7 @@ class HilLoop:
         self.cycles = 0
         self.deadline_misses = 0
         self.overruns = 0
-        self.cycle_log = CycleLog()
+        self.stats = RunStats(self.h, np.asarray(controller.ocp.spec.weights.alpha) > 0)
         skew = self.lc.latch_skew_s if self.lc.clock == "realtime" else 0.0
         self.estimator = Estimator(cfg, self.lc.fk_residual_factor, skew)
         self.torque = model.static_tension_distribution(cfg, np.asarray(cfg.home.position_m)).torque_nm
@@ -274,7 +349,7 @@ class HilLoop:
         if remaining > self.lc.busy_wait_s:
             time.sleep(remaining - self.lc.busy_wait_s)
         while time.monotonic() < self._next_deadline:
-            pass
+            time.sleep(0)  # spins without holding the interpreter lock from the rig/telemetry threads
         self._next_deadline += self.h
 
     def _read_estimate(self) -> tuple[np.ndarray, Feedback]:
@@ -428,26 +503,17 @@ class HilLoop:
             if self._prepare_next is not None:
                 self._prepare_next()
             jerk = model.jerk(self.cfg, state[:3], state[3:], cmd.torque_nm, cmd.torque_rate_nmps)
-            lg = self.cycle_log
-            lg.times_s.append(t_s)
-            lg.states.append(state)
-            lg.goals.append(self.controller.goal.position(t_s))
-            lg.torques.append(cmd.torque_nm)
-            lg.rates.append(cmd.torque_rate_nmps)
-            lg.jerks.append(jerk)
-            lg.solve_s.append(cmd.solve_s)
-            lg.success.append(cmd.success)
-            lg.fallback.append(fallback)
-            lg.iterations.append(cmd.iterations)
-            lg.latency_s.append(latency)
-            lg.period_s.append(t_cycle)
+            goal = self.controller.goal.position(t_s)
+            self.stats.add(
+                state, goal, cmd.torque_rate_nmps, jerk, cmd.solve_s, cmd.success, fallback, latency, t_cycle
+            )
             self.sink.log_cycle(
                 CycleRecord(
                     cycle=self.cycles,
                     t_s=t_s,
                     position_m=state[:3],
                     velocity_mps=state[3:6],
-                    goal_m=lg.goals[-1],
+                    goal_m=goal,
                     torque_nm=sent,
                     tension_n=cmd.torque_nm / self.cfg.rig.winch_radius_m,
                     torque_rate_nmps=cmd.torque_rate_nmps,
@@ -516,10 +582,15 @@ class HilLoop:
 
     def run(self, duration_s: float) -> dict:
         """Home, arm, fly ``duration_s``, stop; every exit path goes through the safe stop."""
+        realtime = None
         if self.lc.clock == "realtime" and self.lc.realtime_priority:
-            self.notes = enable_realtime()
+            realtime = enable_realtime()
+            self.notes = realtime.notes
             for note in self.notes:
                 self.log(f"cdpr-hil: note: {note}")
+        switch_was = sys.getswitchinterval()
+        if self.lc.clock == "realtime":
+            sys.setswitchinterval(self.lc.switch_interval_s)
         gc_was_enabled = gc.isenabled()
         gc.collect()
         gc.freeze()  # what exists now is never scanned again; the loop itself allocates little
@@ -540,48 +611,39 @@ class HilLoop:
             if gc_was_enabled:
                 gc.enable()
             gc.unfreeze()
+            sys.setswitchinterval(switch_was)
+            if realtime is not None:
+                realtime.restore()
         return self.summary()
 
     # ------------------------------------------------------------------------------------------- results
 
     def summary(self) -> dict:
-        lg = self.cycle_log
+        st = self.stats
         lim = self.cfg.limits
-        # An exception between two appends of one cycle leaves the lists one apart: use whole cycles.
-        n = min(len(v) for v in vars(lg).values())
-        states = np.array(lg.states[:n]) if n else np.zeros((0, 6))
-        goals = np.array(lg.goals[:n]) if n else np.zeros((0, 3))
-        rates = np.array(lg.rates[:n]) if n else np.zeros((0, self.cfg.rig.n_winches))
-        jerks = np.array(lg.jerks[:n]) if n else np.zeros((0, 3))
-        tracked = np.asarray(self.controller.ocp.spec.weights.alpha) > 0
-        # As closed_loop: the state each command produced (samples 1..) against the goal at that time.
-        err = (states[1:, :3] - goals[1:])[:, tracked] if n > 1 else np.zeros((0, 1))
-        periods = np.diff(np.array(lg.period_s[:n])) if n > 1 else np.zeros(0)
-        jitter = np.abs(periods - self.h)
-        latency = np.array([v for v in lg.latency_s[:n] if math.isfinite(v)])
-        ok = n > 1
+        ok = st.steps > 1
         return {
             "variant": self.controller.ocp.spec.variant,
             "solver": self.controller.backend.name,
             "clock": self.lc.clock,
-            "steps": n,
+            "steps": st.steps,
             "cycles": self.cycles,
-            "rms_position_error_m": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))) if ok else float("nan"),
-            "max_abs_jerk_mps3": float(np.max(np.abs(jerks))) if ok else float("nan"),
+            "rms_position_error_m": st.rms_position_error_m,
+            "max_abs_jerk_mps3": st.max_abs_jerk if ok else float("nan"),
             "torque_nm": {
                 "min": float(self.winches.min_sent_nm),
                 "max": float(self.winches.max_sent_nm),
                 "limits": [lim.torque_min_nm, lim.torque_max_nm],
             },
-            "max_abs_torque_rate_nmps": float(np.max(np.abs(rates))) if ok else 0.0,
-            "z_m": {"min": float(states[:, 2].min()), "max": float(states[:, 2].max())} if ok else {},
-            "solve_ms": percentiles_ms(np.array(lg.solve_s[:n])),
-            "solver_failures": int(np.sum(~np.array(lg.success[:n], dtype=bool))) if ok else 0,
-            "solver_fallbacks": int(np.sum(np.array(lg.fallback[:n], dtype=bool))) if ok else 0,
+            "max_abs_torque_rate_nmps": st.max_abs_rate if ok else 0.0,
+            "z_m": {"min": st.z_min, "max": st.z_max} if ok else {},
+            "solve_ms": st.solve.summary_ms(),
+            "solver_failures": st.failures if ok else 0,
+            "solver_fallbacks": st.fallbacks if ok else 0,
             "solve_overruns": self.overruns,
             "deadline_misses": self.deadline_misses,
-            "cycle_jitter_ms": percentiles_ms(jitter),
-            "feedback_latency_ms": percentiles_ms(latency),
+            "cycle_jitter_ms": st.jitter.summary_ms(),
+            "feedback_latency_ms": st.latency.summary_ms(),
             "frames": {
                 "sent": self.winches.frames["sent"],
                 "received": self.winches.frames["received"],

@@ -68,7 +68,11 @@ def _cycles(log: Path, n: int, result: ReplayResult):
             t0 = frame.timestamp if t0 is None else t0
             sync = (msg.count, frame.timestamp - t0)
             counts, rates, torques = {}, {}, {}
-        elif isinstance(msg, fp.EncoderFeedback) and sync is not None and msg.sync_count == sync[0]:
+        elif (
+            isinstance(msg, fp.EncoderFeedback)
+            and sync is not None
+            and msg.sync_count == sync[0] % fp.FEEDBACK_SYNC_COUNT_MODULUS
+        ):
             counts[msg.node] = msg.position_counts
             rates[msg.node] = msg.velocity_counts_per_s
         elif isinstance(msg, fp.TorqueCommand) and sync is not None:

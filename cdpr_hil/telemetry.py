@@ -38,8 +38,10 @@ viewer, and for the rig PC a gRPC server plus a web viewer that a laptop on the 
 
 from __future__ import annotations
 
+import array
 import atexit
 import math
+import os
 import socket
 import subprocess
 import sys
@@ -55,8 +57,12 @@ from urllib.parse import quote
 
 import numpy as np
 import pyarrow as pa
-import rerun as rr
-import rerun.blueprint as rrb
+
+# The flight recording is written without an RRD footer (see open_sink); rerun warns about that on every
+# file it opens. Said once in the README instead; the user's own RUST_LOG wins.
+os.environ.setdefault("RUST_LOG", "warn,re_log_encoding::rrd::file_sink=error")
+import rerun as rr  # noqa: E402
+import rerun.blueprint as rrb  # noqa: E402
 
 from cdpr_hil import model
 from cdpr_hil.config import RigConfig
@@ -595,7 +601,8 @@ class TelemetrySink:
         self._enqueued = 0
         self._dropped = 0
         self._events_dropped = 0
-        self._cost_ns = [0] * _COST_SAMPLES
+        # Machine integers, not a list of int objects: recording the cost allocates nothing.
+        self._cost_ns = array.array("q", bytes(8 * _COST_SAMPLES))
         self._cost_count = 0
         self._cost_sum_ns = 0
         self._cost_max_ns = 0
@@ -1009,6 +1016,7 @@ def open_sink(
     viewer_port: int = 9876,
     server_memory_limit: str = "1GiB",
     plot_window_s: float | None = 10.0,
+    rrd_footer: bool = False,
     announce: Any = print,
     **sink_options: Any,
 ) -> TelemetrySink | NullSink:
@@ -1017,7 +1025,9 @@ def open_sink(
     laptop on the network opens the printed URL). Nothing asked for gives a :class:`NullSink`.
 
     ``announce`` receives the URLs to print (``print`` by default; None to keep quiet); the gRPC URL is
-    also ``sink.url``. ``sink_options`` go to :class:`TelemetrySink`."""
+    also ``sink.url``. ``rrd_footer`` writes rerun's chunk manifest at the end of the file (faster random
+    access, but its memory grows with the run: off by default). ``sink_options`` go to
+    :class:`TelemetrySink` (``flush_period_s`` defaults to 0.1 s with a live viewer, 1 s for a file)."""
     if rrd_path is None and not viewer and not serve:
         return NullSink()
     cfg = cfg or RigConfig()
@@ -1027,7 +1037,10 @@ def open_sink(
     sinks: list[Any] = []
     if rrd_path is not None:
         Path(rrd_path).parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(rr.FileSink(str(rrd_path)))
+        # No footer: rerun keeps the footer's per-chunk manifest in memory until the file closes, which
+        # grows without bound over a long flight (measured ~200 B a chunk, ~40 chunks a batch); the file
+        # streams and reads back as well without it (`rerun rrd optimize` adds one afterwards).
+        sinks.append(rr.FileSink(str(rrd_path), write_footer=rrd_footer))
     url = None
     # A laptop reaches the rig PC by its name; a server bound to one address is reached there.
     host = socket.gethostname() if bind_ip in ("0.0.0.0", "::") else bind_ip
@@ -1050,6 +1063,8 @@ def open_sink(
             if web:
                 announce(f"telemetry: open http://{host}:{web_port}/?url={quote(url, safe='')}")
             announce(f"telemetry: or a native viewer: rerun --connect {url}")
+    # A file alone needs no 10 Hz updates: 1 s batches make it ~4x smaller (fewer, longer chunks).
+    sink_options.setdefault("flush_period_s", 0.1 if (viewer or serve) else 1.0)
     return TelemetrySink(rec, cfg, url=url, **sink_options)
 
 

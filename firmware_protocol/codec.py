@@ -56,7 +56,6 @@ _FIELDS: dict[FrameKind, tuple[type, tuple[_Field, ...]]] = {
             ("position_counts", "Position", _same),
             ("velocity_counts_per_s", "Velocity", float),
             ("sync_count", "SyncCount", _same),
-            ("counter", "Counter", _same),
         ),
     ),
     FrameKind.STATUS: (

@@ -1,4 +1,5 @@
-"""Generation of everything derived from the DBC: the C codec, the shared test vectors, README tables.
+"""Generation of everything derived from the DBC: the C codec and its params header, the shared test
+vectors, README tables.
 
 tools/gen_c_codec.py writes these files; tests/protocol checks the checked-in copies are not stale.
 The generated C is integer-only (cantools --no-floating-point-numbers): motor-controller MCUs
@@ -15,7 +16,7 @@ from pathlib import Path
 import cantools
 from cantools.database.can.c_source import generate
 
-from .frames import DBC_PATH
+from .frames import DBC_PATH, FrameKind, counter_rule, protocol_version
 from .tables import fill_readme
 from .vectors import build_vectors
 
@@ -57,6 +58,49 @@ def generate_c_sources(dbc_path: Path = DBC_PATH) -> dict[str, str]:
     return {f"{DATABASE_NAME}.h": _stamp(header, digest), f"{DATABASE_NAME}.c": _stamp(source, digest)}
 
 
+PARAMS_HEADER = f"{DATABASE_NAME}_params.h"
+# The C name of each frame kind in the params header (as enum cdpr_kind in cdpr_protocol_rules.h).
+_C_KIND = {
+    FrameKind.NMT: "NMT",
+    FrameKind.SYNC: "SYNC",
+    FrameKind.EMERGENCY: "EMCY",
+    FrameKind.ENCODER_FEEDBACK: "ENCODER_FB",
+    FrameKind.TORQUE_COMMAND: "TORQUE_CMD",
+    FrameKind.STATUS: "STATUS",
+}
+
+
+def generate_params_header() -> str:
+    """The protocol's numbers the C rules need that cantools does not generate: the version, and each
+    frame kind's counter rule (modulus, CdprCounterMaxDelta), all read from the DBC."""
+    major, minor = protocol_version().split(".")
+    lines = [
+        "/*",
+        f" * {PARAMS_HEADER} - the numbers of the cdpr-hil winch protocol that cdpr_protocol_rules.c",
+        " * needs beyond the generated codec: its version and each frame kind's alive counter rule.",
+        " *",
+        f" * This file was generated from {DATABASE_NAME}.dbc",
+        f" *        (sha256 {dbc_sha256()}) by tools/gen_c_codec.py. Do not edit.",
+        " */",
+        "#ifndef CDPR_PROTOCOL_PARAMS_H",
+        "#define CDPR_PROTOCOL_PARAMS_H",
+        "",
+        "/* The number at the end of the DBC's VERSION string. */",
+        f'#define CDPR_PROTOCOL_VERSION "{major}.{minor}"',
+        f"#define CDPR_PROTOCOL_VERSION_MAJOR ({major}u)",
+        f"#define CDPR_PROTOCOL_VERSION_MINOR ({minor}u)",
+        "",
+        "/* Each frame kind's alive counter: the modulus (2^bits of its counter signal) and the largest",
+        " * forward jump a receiver accepts (the frame's CdprCounterMaxDelta; 1: previous + 1 only). */",
+    ]
+    for kind, name in _C_KIND.items():
+        modulus, max_delta = counter_rule(kind)
+        lines.append(f"#define CDPR_{name}_COUNTER_MODULUS ({modulus}u)")
+        lines.append(f"#define CDPR_{name}_COUNTER_MAX_DELTA ({max_delta}u)")
+    lines += ["", "#endif /* CDPR_PROTOCOL_PARAMS_H */", ""]
+    return "\n".join(lines)
+
+
 def vectors_text() -> str:
     """The vectors as JSON, one vector a line so that diffs stay readable."""
     lines = ["{"]
@@ -79,6 +123,7 @@ def vectors_text() -> str:
 def expected_files() -> dict[Path, str]:
     """Every derived file and the text it must have."""
     files = {C_DIR / name: text for name, text in generate_c_sources().items()}
+    files[C_DIR / PARAMS_HEADER] = generate_params_header()
     files[VECTORS_PATH] = vectors_text()
     files[README_PATH] = fill_readme(README_PATH.read_text(encoding="utf-8"))
     return files

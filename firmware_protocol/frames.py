@@ -48,8 +48,9 @@ class FrameSpec:
     length: int
     message: DbcMessage
     raw_limits: dict[str, tuple[int, int]]  # signal name -> inclusive raw [min, max] from the DBC
-    counter_signal: str
-    counter_modulus: int
+    counter_signal: str  # the frame's alive counter: Counter; SYNC's Count; EncoderFb's SyncCount
+    counter_modulus: int  # 2 ** the counter signal's length
+    counter_max_delta: int  # a receiver accepts a forward jump of 1..this (the DBC's CdprCounterMaxDelta)
 
 
 def _raw_limits(message: DbcMessage) -> dict[str, tuple[int, int]]:
@@ -67,13 +68,26 @@ def _raw_limits(message: DbcMessage) -> dict[str, tuple[int, int]]:
     return limits
 
 
+# The counter signal of the frame kinds that have no ``Counter``: SYNC's count is its own alive counter,
+# and EncoderFb (one frame per SYNC) carries the low bits of the count of the SYNC it answers.
+COUNTER_SIGNALS = {FrameKind.SYNC: "Count", FrameKind.ENCODER_FEEDBACK: "SyncCount"}
+MAX_DELTA_ATTRIBUTE = "CdprCounterMaxDelta"
+
+
+def _max_delta(message: DbcMessage) -> int:
+    attrs = message.dbc.attributes if message.dbc is not None else {}
+    if MAX_DELTA_ATTRIBUTE in attrs:
+        return int(attrs[MAX_DELTA_ATTRIBUTE].value)
+    return int(database().dbc.attribute_definitions[MAX_DELTA_ATTRIBUTE].default_value)
+
+
 def _spec(message: DbcMessage) -> FrameSpec:
     match = _PER_NODE_NAME.match(message.name)
     if match:
         kind, node = FrameKind(match["kind"]), int(match["node"])
     else:
         kind, node = FrameKind(message.name), 0
-    counter_signal = "Count" if kind is FrameKind.SYNC else "Counter"
+    counter_signal = COUNTER_SIGNALS.get(kind, "Counter")
     counter = message.get_signal_by_name(counter_signal)
     return FrameSpec(
         frame_id=message.frame_id,
@@ -84,6 +98,7 @@ def _spec(message: DbcMessage) -> FrameSpec:
         raw_limits=_raw_limits(message),
         counter_signal=counter_signal,
         counter_modulus=1 << counter.length,
+        counter_max_delta=_max_delta(message),
     )
 
 
@@ -131,11 +146,26 @@ def node_ids() -> tuple[int, ...]:
     return tuple(sorted(nodes))
 
 
+def counter_rule(kind: FrameKind) -> tuple[int, int]:
+    """(modulus, max_delta) of a frame kind's alive counter, from the DBC (the same for every node)."""
+    node = 0 if kind in BROADCAST_KINDS else node_ids()[0]
+    spec = spec_for_id(frame_id(kind, node))
+    return spec.counter_modulus, spec.counter_max_delta
+
+
 def signal_range(kind: FrameKind, signal: str) -> tuple[float, float]:
     """Physical [min, max] of a signal, from the DBC (the same for every node)."""
     node = 0 if kind in BROADCAST_KINDS else node_ids()[0]
     sig = spec_for_id(frame_id(kind, node)).message.get_signal_by_name(signal)
     return float(sig.minimum), float(sig.maximum)
+
+
+def protocol_version() -> str:
+    """The protocol's version, the number at the end of the DBC's VERSION string ("1.1")."""
+    match = re.search(r"(\d+)\.(\d+)$", database().version or "")
+    if match is None:
+        raise ValueError(f"the DBC's VERSION {database().version!r} does not end in <major>.<minor>")
+    return match.group(0)
 
 
 def network_attribute(name: str) -> int:

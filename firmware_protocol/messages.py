@@ -79,7 +79,7 @@ EMCY_CODE_BY_BIT = {bit: EmcyCode[bit.name] for bit in ErrorBits if bit.name != 
 
 @dataclass(frozen=True)
 class Sync:
-    """Controller -> all. Starts a cycle; ``count`` (0..255) is also its alive counter."""
+    """Controller -> all. Starts a cycle; ``count`` (0..65535) is also its alive counter."""
 
     count: int
     KIND: ClassVar[FrameKind] = FrameKind.SYNC
@@ -118,15 +118,15 @@ class TorqueCommand:
 
 @dataclass(frozen=True)
 class EncoderFeedback:
-    """Winch ``node`` -> controller, once per accepted SYNC; ``sync_count`` is that SYNC's count."""
+    """Winch ``node`` -> controller, once per accepted SYNC. ``sync_count`` is that SYNC's count mod
+    FEEDBACK_SYNC_COUNT_MODULUS (its low 12 bits) and is also this frame's alive counter: it has no other."""
 
     node: int
     position_counts: int
     velocity_counts_per_s: float  # 16 counts/s resolution
-    sync_count: int
-    counter: int = 0
+    sync_count: int  # 0..4095
     KIND: ClassVar[FrameKind] = FrameKind.ENCODER_FEEDBACK
-    COUNTER_FIELD: ClassVar[str] = "counter"
+    COUNTER_FIELD: ClassVar[str] = "sync_count"
 
 
 @dataclass(frozen=True)

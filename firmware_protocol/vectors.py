@@ -1,24 +1,38 @@
 """The test vectors shared by the Python and the C codec (firmware_protocol/test_vectors.json).
 
 Every vector is computed by this Python codec; the C test harness must produce the same bytes
-from the same raw values, the same raw values from the same bytes, and the same rejection reason
-for every bad frame. The values come from a fixed LCG, not ``random``, so the file is the same on
-every Python version.
+from the same raw values, the same raw values from the same bytes, the same rejection reason for
+every bad frame, the same counter verdicts, and the same receive verdict (reason, applied or not)
+for every frame of a stream. The values come from a fixed LCG, not ``random``, so the file is the
+same on every Python version.
 """
 
 from __future__ import annotations
 
+import collections
 from typing import Any
 
 import can
 
-from .codec import decode, encode_raw, unpack_checked
-from .counters import counter_verdict
+from .codec import decode, encode, encode_raw, unpack_checked
+from .counters import Receiver, counter_verdict
 from .crc import seal
 from .errors import ProtocolError
-from .frames import FrameSpec, all_specs, frame_id, node_ids
+from .frames import FrameSpec, all_specs, frame_id, node_ids, protocol_version
+from .messages import (
+    DriveState,
+    Emergency,
+    EncoderFeedback,
+    ErrorBits,
+    NmtCode,
+    NmtCommand,
+    ProtocolMessage,
+    Status,
+    Sync,
+    TorqueCommand,
+)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: protocol 1.1, the receive streams
 
 
 class _Lcg:
@@ -132,6 +146,11 @@ def _counter_sequences() -> list[dict[str, Any]]:
         (16, 3, [0, 1, 3, 6, 7, 11, 12, 12, 13]),
         (256, 1, [250, 251, 252, 253, 254, 255, 0, 1, 1, 2, 200, 201, 0]),
         (256, 1, [0, 128, 129, 127, 128]),
+        # TorqueCmd's rule: 2 lost frames accepted, 3 lost rejected, across the 8-bit wrap.
+        (256, 3, [10, 11, 13, 16, 20, 21, 21, 253, 254, 0, 3, 7, 8, 8, 5]),
+        (256, 3, [255, 2, 5, 9, 12, 15, 16]),
+        (4096, 1, [4093, 4094, 4095, 0, 1, 1, 3, 4, 2052, 2053]),  # EncoderFb.SyncCount, 12 bits
+        (65536, 1, [65533, 65534, 65535, 0, 1, 1, 3, 4, 32772, 32773]),  # SYNC.Count, 16 bits
     ]
     out = []
     for modulus, max_delta, seq in sequences:
@@ -145,11 +164,93 @@ def _counter_sequences() -> list[dict[str, Any]]:
     return out
 
 
+def _bad_crc(frame: can.Message) -> can.Message:
+    data = bytearray(frame.data)
+    data[0] ^= 0x01
+    return can.Message(arbitration_id=frame.arbitration_id, data=bytes(data), is_extended_id=False)
+
+
+def _stream_cases() -> list[tuple[str, list[ProtocolMessage | can.Message]]]:
+    nmt, t1 = NmtCode, 1
+
+    def torque(counter: int) -> TorqueCommand:
+        return TorqueCommand(t1, 0.5, counter)
+
+    def status(counter: int) -> Status:
+        return Status(t1, DriveState.ARMED, ErrorBits.NONE, 48.0, 35.0, 0.25, counter)
+
+    return [
+        (
+            "TorqueCmd: 1 or 2 lost accepted, 3 lost skipped, stale, the 8-bit wrap, a bad CRC",
+            [torque(c) for c in (10, 11, 13, 16, 20, 21, 21, 254, 255, 1, 4)]
+            + [_bad_crc(encode(torque(5))), torque(5), torque(200)],
+        ),
+        (
+            "NMT: ESTOP and DISARM applied despite their counter, ARM and CLEAR_ERRORS not",
+            [
+                NmtCommand(nmt.ARM, 0, 4),
+                NmtCommand(nmt.DISARM, 0, 4),  # stale, applied
+                NmtCommand(nmt.ESTOP, 0, 9),  # skipped, applied
+                NmtCommand(nmt.ARM, 0, 9),  # stale, dropped
+                NmtCommand(nmt.CLEAR_ERRORS, 0, 10),
+                NmtCommand(nmt.CLEAR_ERRORS, 0, 10),  # stale, dropped
+                NmtCommand(nmt.DISARM, 2, 200),  # skipped, applied
+                NmtCommand(nmt.ARM, 2, 202),  # skipped, dropped
+                NmtCommand(nmt.ARM, 2, 203),
+                _bad_crc(encode(NmtCommand(nmt.DISARM, 0, 7))),  # not a counter error: dropped
+                NmtCommand(nmt.ESTOP, 0, 255),
+                NmtCommand(nmt.DISARM, 0, 0),  # the 8-bit wrap
+                NmtCommand(nmt.DISARM, 0, 0),  # stale, applied
+            ],
+        ),
+        (
+            "SYNC: 2 lost accepted, 3 lost skipped, the 16-bit wrap",
+            [Sync(c) for c in (65533, 65534, 65535, 1, 4, 4, 8, 9)],
+        ),
+        (
+            "EncoderFb: SyncCount is the counter, the 12-bit wrap",
+            [EncoderFeedback(t1, 100 * c, 16.0, c) for c in (4094, 4095, 0, 0, 1, 5)],
+        ),
+        (
+            "Emcy: the 8-bit wrap",
+            [Emergency(t1, 0x8200, ErrorBits.BAD_FRAME, c, c) for c in (254, 255, 0, 0, 2)],
+        ),
+        ("Status: the 4-bit wrap", [status(c) for c in (14, 15, 0, 0, 1, 3)]),
+        (
+            "streams are per id: the same counter on another node's id is a first frame",
+            [TorqueCommand(n, 0.0, 7) for n in node_ids()] + [TorqueCommand(1, 0.0, 7)],
+        ),
+    ]
+
+
+def _receive_streams() -> list[dict[str, Any]]:
+    """Frames through one receiver with the protocol's rule (Receiver(): the DBC's max delta per id):
+    for each, the first violation (or ok) and whether it is applied."""
+    out = []
+    for name, items in _stream_cases():
+        rx = Receiver()
+        frames, expect = [], []
+        for item in items:
+            frame = item if isinstance(item, can.Message) else encode(item)
+            frames.append([frame.arbitration_id, bytes(frame.data).hex()])
+            before = collections.Counter(rx.violations)
+            try:
+                rx.receive(frame)
+            except ProtocolError as exc:
+                expect.append(f"{exc.reason.value}:drop")
+                continue
+            new = list(rx.violations - before)
+            expect.append(f"{new[0].value if new else 'ok'}:apply")
+        out.append({"name": name, "frames": frames, "expect": expect})
+    return out
+
+
 def build_vectors() -> dict[str, Any]:
     """All vectors, as written to test_vectors.json."""
     valid = _valid_frames(_Lcg(0xCD9F))
     return {
         "format": FORMAT_VERSION,
+        "protocol": protocol_version(),
         "crc": {
             "algorithm": "CRC-8/AUTOSAR",
             "poly": 0x2F,
@@ -159,4 +260,5 @@ def build_vectors() -> dict[str, Any]:
         },
         "frames": valid + _bad_frames(valid),
         "counters": _counter_sequences(),
+        "streams": _receive_streams(),
     }

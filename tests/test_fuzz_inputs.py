@@ -484,11 +484,12 @@ def test_garbage_on_the_bus_is_rejected_and_counted_on_both_sides_while_the_run_
     got, frames = run.after["rejected_final"], run.after["frames_final"]
     assert {k: got.get(k, 0) for k in expect_ctl} == expect_ctl
     assert frames["foreign"] == foreign
-    # Replays: rejected by their counter, or (an answer to an old SYNC) counted stale; the real frame
-    # after a replay can be rejected too (the counter rule resynchronises on the next one).
+    # Replays: rejected by their counter (EncoderFb: by the SYNC it answers, older than the winch's last
+    # frame), or counted stale; the real Status after a replayed one can be rejected too (the counter rule
+    # resynchronises on the next one), the real EncoderFb never is (a replay is not its reference).
     replays_to_ctl = sum(1 for k, f in sent if k == "replay" and f.arbitration_id in ours)
     counter_rejections = got.get("stale_counter", 0) + got.get("skipped_counter", 0)
-    assert counter_rejections + frames["stale"] >= replays_to_ctl
+    assert counter_rejections + frames.get("stale", 0) >= replays_to_ctl
     # The winches: every listening winch rejects what it hears — unknown ids (all four), malformed NMT
     # (all four), a malformed TorqueCmd (its winch).
     expect_rig = {"bad_crc": 0, "bad_dlc": 0, "unknown_id": 0}

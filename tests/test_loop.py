@@ -114,3 +114,26 @@ def test_garbage_on_the_bus_is_rejected_and_counted_while_the_run_goes_on(cfg: R
     assert s["final_state"] == "IDLE" and s["faults"] == [] and s["steps"] == 20
     assert s["frames"]["rejected"] >= 2 * sent - 4
     assert set(s["frames"]["rejected_by_reason"]) >= {"bad_crc", "bad_dlc"}
+
+
+def _vm_locked_kb() -> int:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmLck:"))
+
+
+def test_a_realtime_run_leaves_the_process_as_it_found_it(cfg: RigConfig) -> None:
+    """A realtime run raises its thread to SCHED_FIFO, pins it and locks memory where permitted; after it,
+    a library caller's process is back to what it was (a child it starts later would otherwise inherit
+    the real-time priority and can starve the machine)."""
+    import os
+
+    policy, affinity, locked = os.sched_getscheduler(0), os.sched_getaffinity(0), _vm_locked_kb()
+    spec = OcpSpec.aerial("no-jerk", horizon=10, step_s=0.02)
+    s = fly(cfg, spec, FigureEight(amplitude_m=0.05), 0.3, RunOptions(clock="realtime", signals=False),
+            log=lambda m: None)  # fmt: skip
+    assert s["final_state"] == "IDLE"
+    assert os.sched_getscheduler(0) == policy
+    assert os.sched_getaffinity(0) == affinity
+    assert _vm_locked_kb() == locked
+    permitted = not any("SCHED_FIFO" in n for n in s["realtime_notes"])
+    print(f"SCHED_FIFO was {'permitted' if permitted else 'not permitted'} here: {s['realtime_notes']}")

@@ -99,47 +99,31 @@ def quick_soak(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 def test_quick_soak_rides_through_switching_faults_with_clean_counters_clock_and_records(quick_soak) -> None:
     c = quick_soak["checks"]
-    failed = {k: v for k, v in c.items() if k not in ("memory_flat", "memory_flat_beyond_cycle_log",
-                                                      "no_slowdown") and not v}  # fmt: skip
+    failed = {k: v for k, v in c.items() if k not in ("memory_flat", "no_slowdown") and not v}
     assert not failed, (failed, quick_soak["faults"], quick_soak["can_log"], quick_soak["clock"])
     assert quick_soak["cycles"] == soak_tool.QUICK_CYCLES
     names = {g["name"] for g in quick_soak["segments"]}
     assert names == {s.name for s in soak_tool.SEGMENTS}  # every fault switched on and off once
 
 
-def test_quick_soak_heap_grows_by_nothing_but_the_loops_per_cycle_record(quick_soak) -> None:
-    """A guard against a gross per-cycle leak (a frame and an array retained every cycle is > 400 B): what
-    the traced Python heap grows by beyond HilLoop.cycle_log over the second half — ~200 B/cycle here, the
-    bounded buffers still filling in so short a run (the winches' event logs, the noise node's 300-cycle
-    window). The full soak measures the process's memory over 100 000 cycles."""
-    beyond = quick_soak["memory"]["traced_beyond_cycle_log_slope"]
-    assert beyond <= 400, quick_soak["heap"]
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="HilLoop keeps every RUNNING cycle in CycleLog (12 lists, ~1 kB a cycle: 100 MB per 100 000 "
-    "cycles) for its end-of-run summary, so a long run's memory grows without bound (fix: running "
-    "aggregates for the summary plus a bounded ring of recent cycles; the .rrd already has every cycle)",
-)
 def test_quick_soak_memory_is_flat(quick_soak) -> None:
-    assert quick_soak["checks"]["memory_flat"], quick_soak["memory"]
+    """The traced Python heap over the second half grows by less than 64 B a cycle (a frame or an array
+    retained every cycle is more): the loop keeps running aggregates, not its cycles."""
+    assert quick_soak["checks"]["memory_flat"], (quick_soak["memory"], quick_soak["heap"])
 
 
 # ---------------------------------------------------------------------------------------------------------
-# gaps found, each a strict xfail with its fix
+# gaps found: each was a strict xfail with its fix, and is now a test of the fix (protocol 1.1, the rig's
+# SYNC check) unless it is still marked
 # ---------------------------------------------------------------------------------------------------------
 
 H = fc.FAST.step_s
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="rig_sim/rig.py advances the lockstep clock on any frame with SYNC's id (is_sync tests the id "
-    "only): a malformed or replayed SYNC from another node moves the simulated world one period (fix: "
-    "advance only on a SYNC that decodes and carries the next count, after the loss draw as now)",
-)
 def test_a_malformed_sync_does_not_move_the_lockstep_clock(cfg: RigConfig) -> None:
+    """The lockstep rig used to advance its clock on any frame with SYNC's id. Now only a SYNC that
+    decodes moves it: one with a wrong checksum or protocol 1.0's length is delivered like any frame, every
+    winch rejects and counts it, and the world stays where it is."""
     channel = "reliability-sync"
     bus = can.Bus(interface="virtual", channel=channel)
     rig_bus = can.Bus(interface="virtual", channel=channel)
@@ -150,12 +134,22 @@ def test_a_malformed_sync_does_not_move_the_lockstep_clock(cfg: RigConfig) -> No
             bad = bytearray(fp.encode(fp.Sync(1)).data)
             bad[0] ^= 0xFF  # the checksum wrong
             bus.send(can.Message(arbitration_id=fc.SYNC_ID, data=bytes(bad), is_extended_id=False))
+            short = bytearray(fp.encode(fp.Sync(1)).data[:2])  # 2 bytes, a right checksum over them
+            short[0] = fp.frame_crc(fc.SYNC_ID, short)
+            bus.send(can.Message(arbitration_id=fc.SYNC_ID, data=bytes(short), is_extended_id=False))
             bus.send(fp.encode(tx.stamp(fp.Sync(0))))
+
+            def seen() -> bool:
+                nodes = rig.summary()["nodes"].values()
+                return all(n["accepted"].get("SYNC") == 2 and sum(n["rejected"].values()) == 2 for n in nodes)
+
             for _ in range(500):
-                if rig.state.syncs >= 3:
+                if seen():
                     break
                 bus.recv(0.002)
-            assert rig.summary()["nodes"]["1"]["rejected"] == {"bad_crc": 1}
+            rejected = {n: v["rejected"] for n, v in rig.summary()["nodes"].items()}
+            assert rejected == dict.fromkeys("1234", {"bad_crc": 1, "bad_dlc": 1})
+            assert rig.state.syncs == 2
             assert rig.time_s == pytest.approx(1 * H)  # two valid SYNCs: t_0 = 0, t_1 = h
         finally:
             bus.shutdown()
@@ -177,40 +171,51 @@ def _replay_hook(pick, at: int):
     return hook
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="EncoderFb carries an 8-bit SyncCount and a 4-bit alive counter: the frame a winch sent 256 "
-    "SYNCs ago matches both, so the controller takes a 2.56 s old reading as this cycle's and rejects the "
-    "real one as stale_counter; with the payload moving that is an fk_residual fault (a denial of service "
-    "by one frame). Fix: a plausibility check in CanWinches (|counts − predicted| within what the last "
-    "rate allows, else reject 'implausible'), or a wider SyncCount in the DBC",
-)
 def test_replay_aliasing_a_feedback_frame_256_syncs_old_is_rejected(cfg: RigConfig) -> None:
+    """Protocol 1.0's EncoderFb had an 8-bit SyncCount and a 4-bit counter: the frame a winch sent 256 SYNCs
+    earlier matched both, so the controller took a 2.56 s old reading as this cycle's and rejected the real
+    one (with the payload swinging, an fk_residual stop: a denial of service by one frame). Since 1.1 the
+    SyncCount has 12 bits and is the frame's counter: that frame answers another SYNC, it is rejected as
+    stale_counter (no newer than the last this winch sent) and counted, the real frame is used, and the
+    run is the one flown without the replay."""
     at = 300
 
     def pick(noise: fc.NoiseNode, k: int) -> can.Message | None:
-        want = (fp.decode(noise.history[fc.SYNC_ID][-1][1]).count + 1) % 256  # the count that goes out next
-        old = [f for j, f in noise.history[fp.frame_id(fp.FrameKind.ENCODER_FEEDBACK, 1)] if j < k - 200]
-        return next((f for f in reversed(old) if fp.decode(f).sync_count == want), None)
+        after = fp.decode(noise.history[fc.SYNC_ID][-1][1]).count + 1  # the count that goes out next
+        alias = (after - 256) % fp.FEEDBACK_SYNC_COUNT_MODULUS  # what an 8-bit SyncCount could not tell apart
+        old = noise.history[fp.frame_id(fp.FrameKind.ENCODER_FEEDBACK, 1)]
+        return next((f for j, f in old if fp.decode(f).sync_count == alias), None)
+
+    def record(k: int, tap: fc.BusTap, noise: fc.NoiseNode | None) -> None:
+        assert noise is not None
+        noise.record(k)
 
     faults = FaultConfig(push=Push((10.0, 0.0, 0.0), 0.5, 0.1))  # the hold controller lets it swing
-    run = fc.fly_case(cfg, fc.FAST, FigureEight(), 3.5, solver="hold", faults=faults,
-                      hook=_replay_hook(pick, at), noise_seed=1, trace=False)  # fmt: skip
+    flights = {}
+    for name, hook in (("replayed", _replay_hook(pick, at)), ("clean", record)):
+        flights[name] = fc.fly_case(cfg, fc.FAST, FigureEight(), 3.5, solver="hold", faults=faults, hook=hook,
+                                    noise_seed=1, trace=False)  # fmt: skip
+    run, clean = flights["replayed"], flights["clean"]
     s = run.summary
     assert run.noise == {"replay": 1}
     assert s["faults"] == [], s["faults"]
-    assert run.after["rejected_final"].get("stale_counter", 0) == 0  # the real frame was not thrown away
+    assert run.after["rejected_final"] == {"stale_counter": 1}  # the replay, and nothing else
+    assert s["frames"]["stale"] == 0
+    # The real frame was used: the same flight as without the replay.
+    assert s["steps"] == clean.summary["steps"]
+    for key in ("rms_position_error_m", "max_abs_torque_rate_nmps"):
+        assert s[key] == pytest.approx(clean.summary[key], rel=1e-9), key
+    for key in ("min", "max"):
+        assert s["torque_nm"][key] == pytest.approx(clean.summary["torque_nm"][key], rel=1e-9), key
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="TorqueCmd's 4-bit alive counter repeats every 16 frames and the winch accepts only "
-    "previous + 1: a command replayed exactly 16 frames later is applied (the real one is then rejected "
-    "as stale), a torque step of up to 16 times the rate bound at the winch. Fix (protocol): a counter "
-    "that cannot alias within the watchdog (8 bits: 2.5 s at 100 Hz), or the winch's own rate limit on "
-    "applied torque",
-)
 def test_replay_aliasing_a_torque_command_16_frames_old_is_rejected(cfg: RigConfig) -> None:
+    """Protocol 1.0's TorqueCmd had a 4-bit counter and the winch accepted only previous + 1: a command
+    replayed exactly 16 frames later was applied (here a step of over 2.5 times the rate bound at the winch,
+    up to 16 times in general). Since 1.1 the counter has 8 bits (2.56 s at 100 Hz, far beyond the 50 ms
+    watchdog): the replay is a skipped counter, rejected and counted. As every rejected frame it becomes
+    the stream's reference, so the real command after it is rejected too: the winch holds its torque one
+    cycle longer, as after a lost command — at most a double step, never the replayed torque."""
     torque_1 = fp.frame_id(fp.FrameKind.TORQUE_COMMAND, 1)
     done = []
 
@@ -230,8 +235,12 @@ def test_replay_aliasing_a_torque_command_16_frames_old_is_rejected(cfg: RigConf
 
     run = fc.fly_case(cfg, fc.FAST, FigureEight(), 0.5, hook=hook, noise_seed=1)
     assert done, "the torque never moved enough"
+    assert run.noise == {"replay": 1} and run.summary["faults"] == []
+    winch_1 = run.rig_summary["nodes"]["1"]
+    rejected = [text for _, kind, text in winch_1["events"] if kind == "rejected"]
+    assert len(rejected) == 2 and all(text.startswith("skipped_counter") for text in rejected), rejected
     ws = fc.winch_side(run, cfg, H)
-    assert ws["max_step_ratio"] <= 1.05, ws
+    assert ws["max_step_ratio"] <= 2.05, ws  # the replayed torque was > 2.5 bounds away
 
 
 def test_a_winch_that_leaves_armed_at_a_hover_is_named(cfg: RigConfig) -> None:
@@ -298,15 +307,30 @@ def test_a_new_controller_does_not_command_winches_it_did_not_arm(reconnect: dic
     assert reconnect["torque_commands_applied_from_second"] == dict.fromkeys("1234", 0)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="a new controller's NMT counter starts at 0 again; when that equals the winches' last NMT "
-    "counter its first DISARM is rejected as stale_counter (the loop now resends DISARM until confirmed, so "
-    "the winches do disarm a cycle later). Only ESTOP is applied despite a counter error "
-    "(counters.is_fail_safe): DISARM is as safe to act on and should be too",
-)
 def test_a_new_controllers_disarm_is_not_lost_to_a_counter_collision(reconnect: dict) -> None:
+    """A new controller's NMT counter starts at 0 again, which is the winches' last NMT counter (the first
+    run's ARM): its first DISARM is a stale counter. It used to be rejected (the DISARM was resent, so the
+    winches disarmed a cycle later); DISARM is now fail-safe like ESTOP (counters.is_fail_safe, the C rules):
+    applied despite the counter, the violation still counted."""
     assert reconnect["nmt_rejected_from_second"] == dict.fromkeys("1234", 0)
+    assert reconnect["disarms_applied_despite_counter_from_second"] == dict.fromkeys(
+        "1234", ["applied despite stale_counter"]
+    )
+    assert reconnect["rig_states_after"] == dict.fromkeys("1234", "DISARMED")
+
+
+def test_one_percent_frame_loss_trips_no_watchdog(cfg: RigConfig) -> None:
+    """Protocol 1.0's winches took only previous + 1, so the frame after a lost one was rejected too and two
+    lost commands two cycles apart tripped a watchdog: this flight (the campaign's 1 % row, its seed) ended
+    in winch_fault at 1.5 s (winch 3's watchdog at 1.49 s, 16 frames rejected). Since 1.1 a winch takes a
+    TorqueCmd or SYNC after up to 2 lost ones (CdprCounterMaxDelta 3): the same losses fly through, nothing
+    rejected, no watchdog trip."""
+    case = next(c for c in fc.cases(full=True) if c.key == "frame_loss 1 %")
+    run = fc.fly_case(cfg, fc.FAST, FigureEight(), 2.5, solver="hold", faults=case.faults, trace=False)
+    s, rs = run.summary, run.rig_summary
+    assert rs["frames"]["lost_in"] > 0 and rs["frames"]["lost_out"] > 0
+    assert s["faults"] == [] and s["steps"] == 250, s["faults"]
+    assert rs["watchdog_trips"] == [] and rs["rejected"] == {}
 
 
 def test_the_quick_matrix_covers_every_fault_of_the_issue() -> None:

@@ -158,10 +158,21 @@ def test_lockstep_trajectory_is_the_models_rk4(make_rig: RigFactory, cfg: RigCon
 
 def test_feedback_answers_the_sync_it_was_asked_for(make_rig: RigFactory) -> None:
     rig, c = make_rig()
-    for _ in range(300):  # past the 8-bit wrap
+    for _ in range(300):  # past the 8-bit wrap of protocol 1.0
         fb = c.sync()
-        assert {f.sync_count for f in fb.values()} == {(c.syncs_sent - 1) % 256}
+        assert {f.sync_count for f in fb.values()} == {(c.syncs_sent - 1) % 4096}
     assert rig.state.syncs == 300
+    # Across EncoderFb.SyncCount's 12-bit wrap and SYNC.Count's 16-bit wrap: SyncCount is the count's low
+    # 12 bits. The jump to each start is a skipped counter for the winches: that SYNC goes unanswered.
+    sync_id = frame_id(FrameKind.SYNC)
+    for start in (4093, 65533):
+        c.tx._next[sync_id] = start  # the commander's SYNC stream jumps ahead
+        assert c.sync(timeout_s=0.05, expect=()) == {}
+        for count in range(start + 1, start + 6):
+            fb = c.sync()
+            assert {f.sync_count for f in fb.values()} == {count % 65536 % 4096}, count
+    assert rig.state.syncs == 312
+    assert all(dict(fw.rejected) == {"skipped_counter": 2} for fw in rig.firmware.values())
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -216,13 +227,13 @@ def test_bad_frames_are_rejected_counted_and_not_applied(make_rig: RigFactory, c
     c.send(TorqueCommand(1, applied))
     c.send_frame(good)  # the same counter again: stale
     c.send(TorqueCommand(1, 12.0))  # inside the DBC's range, beyond the drive's 10 N·m
-    counter = c.frame_for(TorqueCommand(1, 0.0)).data[1] & 0x0F
+    counter = c.frame_for(TorqueCommand(1, 0.0)).data[1]
     saturated = encode_raw(fid, {"Counter": counter, "Torque": -32768})  # raw 0x8000 is never applied
     c.send_frame(can.Message(arbitration_id=fid, data=saturated, is_extended_id=False))
     c.send_frame(can.Message(arbitration_id=fid, data=bytes(3), is_extended_id=False))
     c.send_frame(can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False))
-    jump = c.frame_for(NmtCommand(NmtCode.DISARM, 1)).data[1] + 3
-    c.send_frame(encode(NmtCommand(NmtCode.DISARM, 1, counter=jump % 16)))  # skipped: node 1 stays armed
+    jump = c.frame_for(NmtCommand(NmtCode.CLEAR_ERRORS, 1)).data[1] + 3
+    c.send_frame(encode(NmtCommand(NmtCode.CLEAR_ERRORS, 1, counter=jump % 256)))  # skipped: rejected
     _fly(c, np.tile(hover, (11, 1)))
     c.poll(0.02)
 
@@ -278,12 +289,38 @@ def test_estop_latches_until_clear_which_leaves_the_winch_disarmed(
 
     # An e-stop with a bad (stale) counter is still applied, and still counted.
     stale = c.frame_for(NmtCommand(NmtCode.ESTOP))
-    stale.data[1] = (stale.data[1] & 0xF0) | ((stale.data[1] - 1) % 16)
+    stale.data[1] = (stale.data[1] - 1) % 256
     c.send_frame(can.Message(arbitration_id=0, data=seal(0, bytes(stale.data)), is_extended_id=False))
     c.sync()
     for fw in rig.firmware.values():
         assert fw.state is DriveState.ESTOP
         assert dict(fw.fail_safe_violations) == {"stale_counter": 1} and fw.rx_rejected == 0
+
+
+def test_a_winch_takes_a_command_after_two_lost_ones_and_a_disarm_with_a_stale_counter() -> None:
+    """Protocol 1.1's receive rules at the winch: TorqueCmd's counter may jump by 1..3 (2 lost commands),
+    across its 8-bit wrap; NMT DISARM is applied despite a counter error (fail-safe, like ESTOP), still
+    counted; ARM is not."""
+    ms = 1_000_000
+    fw = WinchFirmware(1)
+    fw.tick(0)  # the BOOT heartbeat: DISARMED
+    fw.receive(encode(NmtCommand(NmtCode.ARM, 1, counter=0)), 1 * ms)
+    assert fw.state is DriveState.ARMED
+    applied = []
+    for i, (counter, torque) in enumerate([(0, 0.1), (2, 0.2), (5, 0.3), (9, 0.4), (10, 0.5), (10, 0.6),
+                                           (254, 0.7), (255, 0.8), (1, 0.9)]):  # fmt: skip
+        msg, _ = fw.receive(encode(TorqueCommand(1, torque, counter)), (2 + i) * ms)
+        applied.append(msg is not None)
+    # +1, 1 lost, 2 lost, 3 lost (skipped), resynchronised, repeated (stale), a jump, +1, 1 lost (the wrap)
+    assert applied == [True, True, True, False, True, False, False, True, True]
+    assert fw.torque_nm == 0.9 and dict(fw.rejected) == {"skipped_counter": 2, "stale_counter": 1}
+
+    msg, _ = fw.receive(encode(NmtCommand(NmtCode.DISARM, 1, counter=0)), 20 * ms)  # the ARM's counter
+    assert msg is not None and fw.state is DriveState.DISARMED and fw.brake_engaged
+    assert dict(fw.fail_safe_violations) == {"stale_counter": 1} and fw.rx_rejected == 3
+    assert fw.errors & ErrorBits.BAD_FRAME  # the violation is still a bad frame
+    msg, _ = fw.receive(encode(NmtCommand(NmtCode.ARM, 1, counter=7)), 21 * ms)  # skipped: not applied
+    assert msg is None and fw.state is DriveState.DISARMED and fw.rejected["skipped_counter"] == 3
 
 
 def test_emcy_is_sent_once_per_inhibit_time_and_merges_later_events() -> None:
@@ -348,8 +385,11 @@ def test_frame_loss_loses_frames_both_ways_and_costs_counters(make_rig: RigFacto
     assert frames["lost_in"] / received == pytest.approx(0.2, abs=0.05)
     sent = sum(frames["sent"].values())
     assert frames["lost_out"] / (sent + frames["lost_out"]) == pytest.approx(0.2, abs=0.05)
-    # A lost TorqueCmd makes the next one a skipped counter: rejected too.
-    assert sum(fw.rejected["skipped_counter"] for fw in rig.firmware.values()) > 0.1 * 150
+    # A winch tolerates 2 lost TorqueCmds or SYNCs in a row (CdprCounterMaxDelta 3): only a third lost one
+    # makes the next a skipped counter (0.8 % of frames at 20 % loss; protocol 1.0: 20 %).
+    skips = [e[2] for fw in rig.firmware.values() for e in fw.events
+             if e[1] == "rejected" and e[2].startswith("skipped_counter")]  # fmt: skip
+    assert len(skips) < 0.03 * 4 * 2 * 150, skips
     assert c.rx.violations  # and the commander sees the gaps in the feedback streams
 
 

@@ -3,10 +3,13 @@
 Reports, per controller: cycle jitter, feedback latency (last encoder frame in → last torque frame out),
 deadline misses, solve overruns, fallbacks and faults; prints a Markdown table and writes JSON.
 
-    python tools/bench_loop.py [--duration 60] [--quick] [--solver rti] [--json out.json]
+    python tools/bench_loop.py [--duration 60] [--quick] [--solver rti] [--rig process|thread] [--json F]
 
-The virtual rig runs in the same process (its 1 kHz tick thread shares the interpreter with the loop),
-which is harder on the loop than a rig on its own bus.
+``--rig process`` (the default where it can run) puts the virtual rig in its own process, as the real
+winches are: ``cdpr-hil rig-sim`` and ``cdpr-hil sim --external-rig`` over ``vcan0`` where it exists,
+else over python-can's ``udp_multicast`` inside a private network namespace (``unshare -n``: on the host
+network its packets would leave the machine). ``--rig thread`` runs the rig in the controller's process
+(its thread shares the interpreter lock with the loop), which is harder on the loop.
 """
 
 from __future__ import annotations
@@ -14,13 +17,73 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import shlex
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 from cdpr_hil.app import RunOptions, fly
 from cdpr_hil.config import RigConfig
 from cdpr_hil.paper import paper_cases
+from cdpr_hil.rig_sim.bus import network_interfaces
+
+NETNS_SETUP = "ip link set lo up && ip route add 239.0.0.0/8 dev lo"
+MULTICAST_CHANNEL = "239.74.163.9"
+# The CLI's scenario and variant for each paper case.
+CLI_CASES = {
+    "aerial-analytic-jerk": ("figure8", "analytic-jerk"),
+    "aerial-linear-jerk": ("figure8", "linear-jerk"),
+    "aerial-jerk-bounds": ("figure8", "jerk-bounds"),
+    "aerial-no-jerk": ("figure8", "no-jerk"),
+    "dynamic-circle": ("circle", "dynamic"),
+    "dynamic-point-to-point": ("point-to-point", "dynamic"),
+}
+
+
+def process_bus() -> tuple[str, str, bool] | None:
+    """(interface, channel, in a namespace) for a rig in another process, or None where none works."""
+    if "vcan0" in network_interfaces():
+        return "socketcan", "vcan0", False
+    if shutil.which("unshare") and shutil.which("ip"):
+        probe = subprocess.run(["unshare", "-n", "sh", "-c", NETNS_SETUP], capture_output=True, timeout=30)
+        if probe.returncode == 0:
+            return "udp_multicast", MULTICAST_CHANNEL, True
+    return None
+
+
+def fly_two_processes(name: str, duration_s: float, solver: str, bus: tuple[str, str, bool]) -> dict:
+    interface, channel, netns = bus
+    scenario, variant = CLI_CASES[name]
+    step_s = paper_cases()[name].spec.step_s
+    py = shlex.quote(sys.executable)
+    with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
+        work = Path(tmp)
+        flags = f"--interface {interface} --channel {channel}"
+        script = f"""
+{NETNS_SETUP if netns else "true"}
+{py} -m cdpr_hil rig-sim {flags} --clock realtime --period {step_s} 2> {work}/rig.err &
+RIG=$!
+for i in $(seq 100); do grep -q ready {work}/rig.err && break; sleep 0.1; done
+{py} -m cdpr_hil sim {flags} --external-rig --clock realtime --scenario {scenario} --variant {variant} \
+    --solver {solver} --duration {duration_s} --summary {work}/ctl.json > {work}/ctl.out 2>&1
+kill -INT $RIG; wait $RIG
+"""
+        cmd = ["unshare", "-n", "sh", "-c", script] if netns else ["sh", "-c", script]
+        subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 300)
+        summary = work / "ctl.json"
+        if not summary.exists():
+            raise RuntimeError(f"{name}: the controller wrote no summary:\n{(work / 'ctl.out').read_text()}")
+        return json.loads(summary.read_text())
+
+
+def fly_in_process(name: str, duration_s: float, solver: str) -> dict:
+    cfg = RigConfig()
+    case = paper_cases()[name]
+    options = RunOptions(solver=solver, clock="realtime", signals=False)
+    return fly(cfg, case.spec, case.goal(cfg), duration_s, options, log=lambda m: None)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,29 +91,37 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=60.0, help="seconds of flight per controller")
     p.add_argument("--quick", action="store_true", help="5 s per controller")
     p.add_argument("--solver", default="rti")
+    p.add_argument(
+        "--rig",
+        choices=["process", "thread"],
+        default=None,
+        help="the virtual rig in its own process (default where possible) or in this one",
+    )
     p.add_argument("--case", action="append", default=None, help="paper case names (default: all six)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     duration = 5.0 if args.quick else args.duration
-    cfg = RigConfig()
-    cases = paper_cases()
-    names = args.case or list(cases)
+    bus = process_bus() if args.rig in (None, "process") else None
+    if args.rig == "process" and bus is None:
+        p.error("--rig process needs vcan0, or unshare and ip for a private network namespace")
+    rig = "process" if bus is not None else "thread"
+    where = f"{bus[0]} {bus[1]}" + (" in a network namespace" if bus[2] else "") if bus else "in-process"
+    print(f"bench_loop: rig in its own process over {where}" if bus else "bench_loop: rig in-process",
+          file=sys.stderr)  # fmt: skip
+    names = args.case or list(paper_cases())
     rows = []
     for name in names:
-        case = cases[name]
         t0 = time.perf_counter()
-        s = fly(
-            cfg,
-            case.spec,
-            case.goal(cfg),
-            duration,
-            RunOptions(solver=args.solver, clock="realtime", signals=False),
-        )
+        if bus is not None:
+            s = fly_two_processes(name, duration, args.solver, bus)
+        else:
+            s = fly_in_process(name, duration, args.solver)
         rows.append(
             {
                 "case": name,
                 "solver": args.solver,
-                "period_ms": case.spec.step_s * 1e3,
+                "rig": rig,
+                "period_ms": paper_cases()[name].spec.step_s * 1e3,
                 "steps": s["steps"],
                 "wall_s": time.perf_counter() - t0,
                 "cycle_jitter_ms": s["cycle_jitter_ms"],
@@ -59,29 +130,31 @@ def main(argv: list[str] | None = None) -> int:
                 "deadline_misses": s["deadline_misses"],
                 "solve_overruns": s["solve_overruns"],
                 "solver_fallbacks": s["solver_fallbacks"],
+                "frames_stale": s["frames"]["stale"],
                 "faults": [f["name"] for f in s["faults"]],
                 "final_state": s["final_state"],
             }
         )
         print(f"{name}: done in {rows[-1]['wall_s']:.1f} s", file=sys.stderr)
     print(
-        "| case | solver | h (ms) | steps | jitter p50/p99/max (ms) | latency p50/p99/max (ms) "
-        "| solve p50/p99 (ms) | misses | overruns | fallbacks | faults |\n" + "|---" * 11 + "|"
+        "| case | h (ms) | steps | jitter p50/p99/max (ms) | latency p50/p99/max (ms) "
+        "| solve p50/p99 (ms) | misses | overruns | fallbacks | late frames | faults |\n" + "|---" * 11 + "|"
     )
     for r in rows:
         j, lat, sv = r["cycle_jitter_ms"], r["feedback_latency_ms"], r["solve_ms"]
         print(
-            f"| {r['case']} | {r['solver']} | {r['period_ms']:g} | {r['steps']} "
+            f"| {r['case']} | {r['period_ms']:g} | {r['steps']} "
             f"| {j['p50']:.3f} / {j['p99']:.3f} / {j['max']:.3f} "
             f"| {lat['p50']:.3f} / {lat['p99']:.3f} / {lat['max']:.3f} "
             f"| {sv['p50']:.2f} / {sv['p99']:.2f} | {r['deadline_misses']} | {r['solve_overruns']} "
-            f"| {r['solver_fallbacks']} | {', '.join(r['faults']) or '-'} |"
+            f"| {r['solver_fallbacks']} | {r['frames_stale']} | {', '.join(r['faults']) or '-'} |"
         )
     if args.json:
         meta = {
             "date": time.strftime("%Y-%m-%d"),
             "machine": platform.platform(),
             "python": platform.python_version(),
+            "rig": where,
         }
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(

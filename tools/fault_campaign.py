@@ -47,6 +47,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -273,19 +274,27 @@ class NoiseNode:
         self.send(frame, "replay")
 
     def _aliases(self, frame: can.Message) -> bool:
-        """True for a replay the protocol cannot tell from the real frame (a known gap, the xfail tests
-        ``test_replay_aliasing_*``): EncoderFb answering the very SYNC count that goes out next (its
-        8-bit count wrapped), or a TorqueCmd whose 4-bit counter is the one the winch expects next."""
+        """True for a replay the protocol cannot tell from the real frame: EncoderFb answering the very
+        SYNC count that goes out next (mod 4096: a replay 4096 SYNCs old, beyond this node's history), or
+        a TorqueCmd whose 8-bit counter is one the winch would accept next (1..CdprCounterMaxDelta ahead:
+        a replay 254..256 commands old, which replays of up to 300 cycles can pick; protocol 1.0's 4-bit
+        counter aliased every 16, see tests/test_reliability.py ``test_replay_aliasing_*``)."""
         try:
             msg = fp.decode(frame)
         except fp.ProtocolError:
             return False
         if isinstance(msg, fp.EncoderFeedback):
             syncs = self.history.get(SYNC_ID)
-            return bool(syncs) and msg.sync_count == (fp.decode(syncs[-1][1]).count + 1) % 256
+            if not syncs:
+                return False
+            next_count = fp.decode(syncs[-1][1]).count + 1
+            return msg.sync_count == next_count % fp.FEEDBACK_SYNC_COUNT_MODULUS
         if isinstance(msg, fp.TorqueCommand):
             sent = self.history.get(frame.arbitration_id)
-            return bool(sent) and msg.counter == (fp.decode(sent[-1][1]).counter + 1) % 16
+            if not sent:
+                return False
+            modulus, max_delta = fp.counter_rule(fp.FrameKind.TORQUE_COMMAND)
+            return 1 <= (msg.counter - fp.decode(sent[-1][1]).counter) % modulus <= max_delta
         return False
 
     def shutdown(self) -> None:
@@ -293,8 +302,9 @@ class NoiseNode:
 
 
 def _garbage_target(rng: np.random.Generator) -> int:
-    # Every protocol id but SYNC's: a malformed SYNC advances the lockstep rig's clock (a rig-sim bug,
-    # see tests/test_reliability.py::test_a_malformed_sync_does_not_move_the_lockstep_clock).
+    # Every protocol id but SYNC's. (A malformed SYNC no longer moves the lockstep rig's clock, see
+    # tests/test_reliability.py::test_a_malformed_sync_does_not_move_the_lockstep_clock; SYNC is left out
+    # so that the garbage rows keep their draws.)
     ids = [i for i in PROTOCOL_IDS if i != SYNC_ID]
     return ids[int(rng.integers(len(ids)))]
 
@@ -615,7 +625,10 @@ def read_rrd(path: Path) -> dict:
     cycles: set[int] = set()
     events: list[str] = []
     try:
-        for chunk in RrdReader(path).stream():
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "RRD file has no footer")  # written so on purpose
+            reader = RrdReader(path)
+        for chunk in reader.stream():
             entity = chunk.entity_path.lstrip("/")
             if entity == "plots/torque/1":
                 batch = chunk.to_record_batch()
@@ -637,8 +650,8 @@ def read_rrd(path: Path) -> dict:
 # ---------------------------------------------------------------------------------------------------------
 
 HARMLESS, DETECTED, EITHER = "harmless", "detected", "harmless or detected"
-# A lossy link shows as a winch that stops answering, a winch whose watchdog tripped (two lost commands
-# two cycles apart: the winch rejects the command after a lost one), or a lost ARM.
+# A lossy link shows as a winch that stops answering, a winch whose watchdog tripped (4 cycles without an
+# accepted command: since protocol 1.1, 3 lost in a row and the one after), or a lost ARM.
 LINK_FAULTS = ("winch_silent", "winch_fault", "arm_refused", "winch_not_armed")
 ESTIMATE_FAULTS = ("fk_residual", "estimate_invalid", "pose_out_of_bounds")
 
@@ -695,8 +708,8 @@ def cases(full: bool) -> list[Case]:
             Case("frame_loss", f"{pct} %", EITHER if pct < 20 else DETECTED,
                  "a lost feedback frame is carried for <= 3 cycles and a lost command is held by the winch; "
                  "a winch silent 4 cycles, a winch whose watchdog tripped, a lost ARM are named and stopped "
-                 "(at 1 % a watchdog trip comes every ~20 s on average: the winch rejects the command after "
-                 "a lost one)",
+                 "(a winch takes the TorqueCmd or SYNC after 2 lost ones, protocol 1.1: at 1 % a trip or a "
+                 "silent winch comes about once in 48 min, at 5 % every ~12 s; a lost ARM is not resent)",
                  names=LINK_FAULTS, faults=FaultConfig(frame_loss_fraction=pct / 100, seed=pct),
                  detect_cycles=None, quick=quick)  # fmt: skip
         )
@@ -796,7 +809,8 @@ def cases(full: bool) -> list[Case]:
         Case("winch_left_armed", "node 2 disarmed in flight", DETECTED,
              "a winch that brakes in flight (DISARMED by another node; on the rig also a reboot) is named "
              "from its next heartbeat (winch_not_armed), or sooner by the lengths it holds while the payload "
-             "moves (fk_residual); the stop's first DISARM collides with the forged counter and is resent",
+             "moves (fk_residual); the stop's first DISARM collides with the forged counter and is applied "
+             "anyway (DISARM is fail-safe), the violation counted",
              names=("winch_not_armed", "winch_fault") + ESTIMATE_FAULTS, forged_disarm_step=30,
              detect_cycles=11),
         Case("bus_off", "controller bus at SYNC 30", DETECTED,
@@ -1087,7 +1101,7 @@ def _garbage_hook(count: int, kinds: tuple[str, ...]):
         noise.record(k)
         if k >= 12:  # from arming on: garbage during homing would only make the loop refuse to arm
             # Replays 1..300 cycles old, skipping the few the protocol cannot tell from the real frame
-            # (NoiseNode._aliases: a known gap with its own xfail tests).
+            # (NoiseNode._aliases: a TorqueCmd 254..256 commands old, a known limit of its 8-bit counter).
             noise.garbage(k, count, kinds, range(1, 301))
 
     return hook
@@ -1103,7 +1117,8 @@ def _forged_disarm_hook(at: int, node: int = 2):
         noise.record(k)
         if k == at:
             last = fp.decode(noise.history[NMT_ID][-1][1])  # the controller's ARM
-            forged = fp.NmtCommand(fp.NmtCode.DISARM, target_node=node, counter=(last.counter + 1) % 16)
+            modulus, _ = fp.counter_rule(fp.FrameKind.NMT)
+            forged = fp.NmtCommand(fp.NmtCode.DISARM, target_node=node, counter=(last.counter + 1) % modulus)
             noise.send(fp.encode(forged), "forged_disarm")
 
     return hook
@@ -1200,6 +1215,12 @@ def reconnect_after_bus_off(cfg: RigConfig, case: Case) -> dict:
         "nmt_rejected_from_second": {
             n: sum(1 for t, kind, text in nodes[n]["events"] if kind == "rejected" and nmt_id in text
                    and t >= rs["sim_time_s"] - 1.0)
+            for n in nodes
+        },  # fmt: skip
+        # DISARMs applied despite a counter error (fail-safe), from the second controller.
+        "disarms_applied_despite_counter_from_second": {
+            n: [text.split(":")[0] for t, kind, text in nodes[n]["events"] if kind == "fail_safe"
+                and "DISARM" in text and t >= rs["sim_time_s"] - 1.0]
             for n in nodes
         },  # fmt: skip
         "rig_states_after": {n: v["state"] for n, v in nodes.items()},

@@ -2,7 +2,7 @@
 does to memory, counters, the clock and the records.
 
     .venv/bin/python tools/soak.py --quick                  # CI: 1 600 cycles, the hold controller
-    .venv/bin/python tools/soak.py --out docs/reliability   # 100 000 cycles (16.7 simulated minutes), IPOPT
+    .venv/bin/python tools/soak.py --out docs/reliability   # 100 000 cycles (16.7 simulated minutes), RTI
 
 The run is :func:`fault_campaign.fly_case` (the parts of ``app.fly``) flying the paper's figure-eight.
 Every ``--segment`` cycles the rig's fault configuration is swapped for the next of :data:`SEGMENTS`
@@ -10,8 +10,9 @@ Every ``--segment`` cycles the rig's fault configuration is swapped for the next
 so faults switch on and off during the run; each is one the loop must ride through (the faults that stop
 a run are the campaign's).
 
-Controllers: ``ipopt`` is the campaign's no-jerk NMPC (N = 30, ~11 ms a step here), the real solver over
-100 000 solves — the point of a soak; ``hold`` (:class:`fault_campaign.HoldBackend`) is a documented
+Controllers: ``rti`` (the default) and ``ipopt`` fly the campaign's no-jerk NMPC (N = 30) with the
+product's real-time solver or the reference one (~11 ms a step here): real solves, 100 000 of them —
+the point of a soak; ``hold`` (:class:`fault_campaign.HoldBackend`) is a documented
 cheap controller whose every "solve" holds the torque, so that ``--quick`` takes seconds in CI: the
 loop, the estimator, the bus, the rig, the CAN log and the telemetry are the real ones.
 
@@ -62,15 +63,16 @@ SETTLE = 10  # cycles of observation after the run (see fault_campaign.fly_case)
 # The rig simulator keeps its trajectory for its summary, thinned 2:1 beyond a bound (100 000 samples by
 # default); a small bound keeps the simulator's own record from passing for the loop's memory.
 SIM = RigSimConfig(trajectory_max_samples=200)
+WINCH_EVENTS_KEPT = 50
 QUICK_CYCLES, QUICK_SEGMENT = 1_600, 200  # every segment once
 FLAT_B_PER_CYCLE = 64.0  # "flat": less than this per cycle over the second half (6.4 MB per 100k cycles)
 SEGMENTS = (
     Segment("none", FaultConfig()),
     Segment("garbage 2/cycle", FaultConfig(), garbage=2),
-    # 0.1 %, not more: the winches reject the frame after a lost one (counter rule, max_delta 1), so two
-    # lost commands two cycles apart trip a winch's watchdog — at 0.5 % about every 70 s, at 0.1 % every
-    # ~16 min (Monte Carlo, 4 winches at 100 Hz): a soak at 0.5 % would end in a named fault, not test
-    # what it is for.
+    # 0.1 %: under protocol 1.0 the winches rejected the frame after a lost one (max_delta 1), so two lost
+    # commands two cycles apart tripped a watchdog (at 1 % every ~20 s, Monte Carlo, 4 winches at 100 Hz).
+    # Since 1.1 a winch accepts a TorqueCmd or SYNC after 2 lost ones (max_delta 3): a trip or a silent
+    # winch takes 3-4 losses in a row, at 1 % about once in 48 min, at 0.5 % never in 9 simulated hours.
     Segment("frame_loss 0.1 %", FaultConfig(frame_loss_fraction=0.001, seed=11)),
     Segment("latency 1 cycle", FaultConfig(latency_s=h, seed=12)),
     Segment("none", FaultConfig()),
@@ -85,23 +87,15 @@ def rss_bytes() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-class CycleLogSize:
-    """What the loop's per-cycle record (``HilLoop.cycle_log``, kept whole for its summary) holds, counted
-    incrementally (its lists only grow): the entries' own sizes (an array's includes its data) plus the
-    lists' slots."""
+# What the soak's own observers hold (the noise node's replay window, tracemalloc's snapshots) is not
+# the product's memory: the traced heap is measured without it.
+HARNESS_FILES = ("*/tools/fault_campaign.py", "*/tools/soak.py", tracemalloc.__file__)
 
-    def __init__(self) -> None:
-        self._done: dict[str, int] = {}
-        self._entries = 0
 
-    def bytes(self, loop) -> int:
-        slots = 0
-        for name, values in vars(loop.cycle_log).items():
-            start = self._done.get(name, 0)
-            self._entries += sum(sys.getsizeof(v) for v in values[start:])
-            self._done[name] = len(values)
-            slots += sys.getsizeof(values)
-        return self._entries + slots
+def product_heap_bytes() -> int:
+    """The traced Python heap, less what the harness allocated."""
+    snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(False, f) for f in HARNESS_FILES])
+    return sum(stat.size for stat in snap.statistics("filename"))
 
 
 class Soak:
@@ -121,7 +115,6 @@ class Soak:
         self.use_tracemalloc = use_tracemalloc
         self.snapshots: dict[str, tracemalloc.Snapshot] = {}
         self.start_sync: int | None = None
-        self.cycle_log = CycleLogSize()
         self.snapshots_at = 0
 
     def _counts(self) -> dict:
@@ -161,17 +154,25 @@ class Soak:
             noise.garbage(k, seg_garbage, ("unknown_id", "extended", "bad_dlc", "bad_crc", "replay"),
                           range(1, 301))  # fmt: skip
         if j % self.sample_every == 0:
+            # The telemetry queue holds up to a second of cycles (~1.5 kB each) in a varying amount:
+            # measured drained, so its filling is not read as growth. Its own time is not the loop's.
+            t_flush = time.perf_counter()
+            self.loop.sink.flush()
+            self._t_last += time.perf_counter() - t_flush
             now = time.perf_counter()
             sample = {"cycle": j, "rss": rss_bytes(), "wall_s": now - self._t_last,
-                      "cycle_log": self.cycle_log.bytes(self.loop),
                       "segment": self._seg_start["name"] if self._seg_start else None}  # fmt: skip
             if self.use_tracemalloc:
-                sample["traced"] = tracemalloc.get_traced_memory()[0]
+                sample["traced"] = product_heap_bytes()
             self.samples.append(sample)
             self._t_last = time.perf_counter()  # the sampling itself is not the loop's time
             if self.use_tracemalloc and "early" not in self.snapshots and j >= self.cycles // 5:
                 self.snapshots["early"] = tracemalloc.take_snapshot()
                 self.snapshots_at = j
+        if self.use_tracemalloc and j == self.cycles - 1:
+            # Still flying: what the run's end builds (summaries, the rig's report) is not the loop's.
+            self.loop.sink.flush()
+            self.snapshots["late"] = tracemalloc.take_snapshot()
 
     def _close_segment(self, j: int) -> None:
         if self._seg_start is None:
@@ -201,25 +202,20 @@ def _slope(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def memory_figures(samples: list[dict]) -> dict:
-    """RSS and (with tracemalloc) the traced heap, raw and less the loop's per-cycle record: the slope
-    over the second half of the run, in bytes per cycle (the first half holds the warm-up: allocator
-    arenas, rerun's buffers, the rig's bounded trajectory filling up)."""
+    """RSS and (with tracemalloc) the traced heap: the slope over the second half of the run, in bytes
+    per cycle (the first half holds the warm-up: allocator arenas, rerun's buffers, the rig's bounded
+    trajectory filling up)."""
     cyc = np.array([x["cycle"] for x in samples], dtype=float)
     rss = np.array([x["rss"] for x in samples], dtype=float)
-    log = np.array([x["cycle_log"] for x in samples], dtype=float)
     half = len(cyc) // 2
     out = {
         "rss_mb_first": float(rss[0]) / 2**20 if len(rss) else None,
         "rss_mb_last": float(rss[-1]) / 2**20 if len(rss) else None,
-        "cycle_log_mb_last": float(log[-1]) / 2**20 if len(log) else None,
         "rss_slope": _slope(cyc[half:], rss[half:]),
-        "cycle_log_slope": _slope(cyc[half:], log[half:]),
-        "rss_beyond_cycle_log_slope": _slope(cyc[half:], rss[half:] - log[half:]),
     }
     if samples and "traced" in samples[0]:
         traced = np.array([x["traced"] for x in samples], dtype=float)
         out["traced_slope"] = _slope(cyc[half:], traced[half:])
-        out["traced_beyond_cycle_log_slope"] = _slope(cyc[half:], traced[half:] - log[half:])
     return out
 
 
@@ -261,18 +257,19 @@ def check_can_log(path: Path, cfg: RigConfig) -> dict:
             undecodable += 1
             continue
         fid = frame.arbitration_id
+        modulus = fp.frames.spec_for_id(fid).counter_modulus  # the DBC's: 16 bits for SYNC, 8 for the rest
         if isinstance(msg, fp.Sync):
             syncs += 1
-            if last_sync is not None and msg.count != (last_sync + 1) % 256:
+            if last_sync is not None and msg.count != (last_sync + 1) % modulus:
                 sync_breaks += 1
-            if last_sync == 255 and msg.count == 0:
+            if last_sync == modulus - 1 and msg.count == 0:
                 wraps[fid] += 1
             last_sync = msg.count
             continue
         value = msg.counter
-        if fid in counters and value != (counters[fid] + 1) % 16:
+        if fid in counters and value != (counters[fid] + 1) % modulus:
             counter_breaks += 1
-        if counters.get(fid) == 15 and value == 0:
+        if counters.get(fid) == modulus - 1 and value == 0:
             wraps[fid] += 1
         counters[fid] = value
         if isinstance(msg, fp.TorqueCommand):
@@ -309,6 +306,10 @@ def soak(cycles: int, controller: str, segment: int, work: Path, use_tracemalloc
 
     def built(rig, winches, loop) -> None:
         s.rig, s.winches, s.loop = rig, winches, loop
+        # Like SIM's trajectory bound: the winches' event logs (1000 entries each) would still be filling
+        # at the end of a quick soak and pass for the loop's memory; 50 fill within its first fifth.
+        for fw in rig.firmware.values():
+            fw.events = collections.deque(fw.events, maxlen=WINCH_EVENTS_KEPT)
 
     if use_tracemalloc:
         tracemalloc.start(1)
@@ -322,16 +323,16 @@ def soak(cycles: int, controller: str, segment: int, work: Path, use_tracemalloc
     s.finish(run.summary["steps"])
     heap = {}
     if use_tracemalloc:
-        late = tracemalloc.take_snapshot()
+        late = s.snapshots.get("late") or tracemalloc.take_snapshot()
         tracemalloc.stop()
         early = s.snapshots.get("early")
         if early is not None:
-            stats = late.compare_to(early, "filename")
+            stats = late.compare_to(early, "lineno")
             heap = {
                 "from_cycle": s.snapshots_at,
                 "to_cycle": cycles,
                 "growth_by_file": {
-                    str(st.traceback[0].filename).replace(str(fc.ROOT) + "/", ""): st.size_diff
+                    str(st.traceback[0]).replace(str(fc.ROOT) + "/", ""): st.size_diff
                     for st in stats[:12]
                     if st.size_diff
                 },
@@ -400,13 +401,11 @@ def verdicts(r: dict) -> dict:
     clean = [g for g in r["segments"] if g["name"] == "none"]
     log = r["can_log"]
     m = r["memory"]
-    beyond = m.get("traced_beyond_cycle_log_slope") if r["tracemalloc"] else m["rss_beyond_cycle_log_slope"]
     ratio = r["wall_per_1000_cycles_s"]["ratio"]
     return {
         "completed_without_fault": r["final_state"] == "IDLE" and not r["faults"],
         # With tracemalloc on, RSS carries its per-block overhead: judged on the traced heap instead.
         "memory_flat": (m["traced_slope"] if r["tracemalloc"] else m["rss_slope"]) <= FLAT_B_PER_CYCLE,
-        "memory_flat_beyond_cycle_log": beyond <= FLAT_B_PER_CYCLE,
         "no_slowdown": None if ratio is None else ratio <= 1.25,
         "counters_clean": log["sync_count_breaks"] == 0 and log["alive_counter_breaks"] == 0
         and all(not g["controller_rejected"] and not g["rig_rejected"] for g in clean),
@@ -427,9 +426,8 @@ def markdown(r: dict, figure: str | None) -> str:
     m = r["memory"]
     w = r["wall_per_1000_cycles_s"]
     log = r["can_log"]
-    which = "traced heap (tracemalloc)" if r["tracemalloc"] else "RSS"
+    which = "traced heap, less the harness" if r["tracemalloc"] else "RSS"
     flat = m["traced_slope"] if r["tracemalloc"] else m["rss_slope"]
-    beyond = m.get("traced_beyond_cycle_log_slope") if r["tracemalloc"] else m["rss_beyond_cycle_log_slope"]
     slow = "–"
     if w["ratio"] is not None:
         slow = f"{w['early']:.2f} → {w['late']:.2f} s per 1000 cycles (×{w['ratio']:.2f})"
@@ -445,9 +443,6 @@ def markdown(r: dict, figure: str | None) -> str:
         f"| completed without a fault | {_ok(c['completed_without_fault'])} | {r['cycles']} cycles flown |",
         f"| memory flat ({which}) | {_ok(c['memory_flat'])} | {flat:.0f} B/cycle over the second half "
         f"(flat: ≤ {FLAT_B_PER_CYCLE:.0f}); RSS {m['rss_mb_first']:.0f} → {m['rss_mb_last']:.0f} MB |",
-        f"| memory flat beyond the loop's per-cycle record | {_ok(c['memory_flat_beyond_cycle_log'])} | "
-        f"`HilLoop.cycle_log` grows {m['cycle_log_slope']:.0f} B/cycle ({m['cycle_log_mb_last']:.0f} MB at "
-        f"the end); the rest {beyond:.0f} B/cycle |",
         f"| no slow-down (fault-free segments) | {_ok(c['no_slowdown'])} | {slow} |",
         f"| counters wrap cleanly | {_ok(c['counters_clean'])} | SYNC count wrapped {log['sync_wraps']}×, "
         f"each TorqueCmd counter ≥ {log['torque_counter_wraps_min']}×; {log['sync_count_breaks']} + "
@@ -502,15 +497,12 @@ def plot(r: dict, path: Path) -> None:
     samples = r["samples"]
     cyc = np.array([x["cycle"] for x in samples])
     rss = np.array([x["rss"] for x in samples]) / 2**20
-    log = np.array([x["cycle_log"] for x in samples]) / 2**20
     wall = np.array([x["wall_s"] for x in samples])
     fig, (a, b) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     a.plot(cyc, rss, label="RSS")
-    a.plot(cyc, rss - log, label="RSS − HilLoop.cycle_log")
     if samples and "traced" in samples[0]:
         traced = np.array([x["traced"] for x in samples]) / 2**20
         a.plot(cyc, traced, ":", label="traced Python heap")
-    a.plot(cyc, log, "--", label="HilLoop.cycle_log")
     a.set_ylabel("MB")
     a.legend(fontsize=8)
     a.set_title(f"soak: {r['cycles']} cycles ({r['simulated_s'] / 60:.1f} simulated min), {r['controller']}")
@@ -529,8 +521,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="1 600 cycles with the hold controller (CI)")
     p.add_argument("--cycles", type=int, default=None, help="cycles to fly (default 100 000; quick 1 600)")
-    p.add_argument("--controller", choices=["ipopt", "hold"], default=None,
-                   help="ipopt (default) or hold (quick's default)")  # fmt: skip
+    p.add_argument("--controller", choices=["rti", "ipopt", "hold"], default=None,
+                   help="rti (default), ipopt, or hold (quick's default)")  # fmt: skip
     p.add_argument("--segment", type=int, default=None, help="cycles per fault segment (2000; quick 200)")
     p.add_argument("--tracemalloc", action=argparse.BooleanOptionalAction, default=None,
                    help="heap growth by file (default: on in --quick; it slows the loop)")  # fmt: skip
@@ -549,7 +541,7 @@ def main(argv: list[str] | None = None) -> int:
         print(markdown(r, None))
         return 0
     cycles = args.cycles or (QUICK_CYCLES if args.quick else 100_000)
-    controller = args.controller or ("hold" if args.quick else "ipopt")
+    controller = args.controller or ("hold" if args.quick else "rti")
     segment = args.segment or (QUICK_SEGMENT if args.quick else 2_000)
     use_tm = args.tracemalloc if args.tracemalloc is not None else args.quick
     with tempfile.TemporaryDirectory(prefix="cdpr-soak-") as tmp:

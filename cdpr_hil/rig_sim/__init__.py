@@ -23,11 +23,12 @@ Public API::
         raises BusOpenError; interface None = python-can's own configuration
     add_arguments(parser), run(args) -> int, main(argv) -> int      ``cdpr-hil rig-sim``
 
-Clocks (see ``rig.py``): in **lockstep** the k-th SYNC moves the world to ``t_k = k · period_s``: the plant
-is integrated from ``t_{k−1}`` with the torques accepted since the previous SYNC held (the first SYNC
-integrates nothing), then every winch that heard it answers with EncoderFb for ``t_k`` (``sync_count`` =
-the SYNC's count). Other frames apply at the current ``t_k``; watchdog, heartbeats and faults run on that
-simulated time. In **realtime** the world follows the wall clock, ticked at 1 kHz; frames apply on arrival.
+Clocks (see ``rig.py``): in **lockstep** the k-th valid SYNC (one that decodes; a malformed one moves
+nothing) moves the world to ``t_k = k · period_s``: the plant is integrated from ``t_{k−1}`` with the
+torques accepted since the previous SYNC held (the first SYNC integrates nothing), then every winch that
+heard it answers with EncoderFb for ``t_k`` (``sync_count`` = the SYNC's count mod 4096). Other frames
+apply at the current ``t_k``; watchdog, heartbeats and faults run on that simulated time. In **realtime**
+the world follows the wall clock, ticked at 1 kHz; frames apply on arrival.
 
 A controller flies it like the real rig: the winches power up DISARMED with their brakes holding the
 payload at home; send SYNC + TorqueCmd every cycle (commands are counted but not applied while

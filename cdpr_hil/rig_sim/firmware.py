@@ -16,6 +16,7 @@ import can
 from firmware_protocol import (
     EMCY_CODE_BY_BIT,
     FAULT_BITS,
+    FEEDBACK_SYNC_COUNT_MODULUS,
     HEARTBEAT_PERIOD_S,
     WATCHDOG_S,
     CounterTx,
@@ -35,7 +36,6 @@ from firmware_protocol import (
     Sync,
     TorqueCommand,
     frame_id,
-    is_fail_safe,
     message_attribute,
 )
 from firmware_protocol import statemachine as sm
@@ -182,7 +182,8 @@ class WinchFirmware:
             self._event(now_ns, "fail_safe", f"applied despite {reason.value}: {msg}")
             out += self.raise_error(ErrorBits.BAD_FRAME, now_ns)
         command = isinstance(msg, (TorqueCommand, NmtCommand))
-        if self.state is DriveState.BOOT and command and not is_fail_safe(msg):
+        estop = isinstance(msg, NmtCommand) and msg.command is NmtCode.ESTOP
+        if self.state is DriveState.BOOT and command and not estop:
             # BOOT ignores commands (an e-stop excepted) until its first heartbeat; SYNC is still answered.
             return None, out
         if isinstance(msg, TorqueCommand):
@@ -261,8 +262,10 @@ class WinchFirmware:
     def feedback(
         self, position_counts: int, velocity_counts_per_s: float, sync_count: int
     ) -> EncoderFeedback:
-        """The EncoderFb answering SYNC ``sync_count``."""
-        return self.tx.stamp(EncoderFeedback(self.node, position_counts, velocity_counts_per_s, sync_count))
+        """The EncoderFb answering the SYNC with count ``sync_count``: its SyncCount, the frame's only
+        counter, is that count's low 12 bits."""
+        count = sync_count % FEEDBACK_SYNC_COUNT_MODULUS
+        return EncoderFeedback(self.node, position_counts, velocity_counts_per_s, count)
 
     def _event(self, now_ns: int, kind: str, text: str) -> None:
         # kind: "state" (a transition), "watchdog", "rejected", "fail_safe"; the last 1000 are kept

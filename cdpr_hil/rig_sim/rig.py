@@ -5,7 +5,8 @@ forward with :meth:`VirtualRig._advance_to`, which runs every timer, scheduled f
 time order and integrates the plant between them (the plant is split exactly at each event, so a brake
 engages at the instant its watchdog tripped).
 
-- **lockstep**: time moves only on SYNC. The k-th frame with SYNC's id (k = 0, 1, ...) moves it to
+- **lockstep**: time moves only on SYNC. The k-th valid SYNC (k = 0, 1, ...; one that decodes: a
+  malformed frame on SYNC's id moves nothing, the winches reject and count it) moves it to
   ``t_k = k · period_s``: the plant is integrated from ``t_{k−1}`` with the torques the winches accepted
   since the previous SYNC held constant (the first SYNC integrates nothing), then each winch that hears
   the SYNC answers with its EncoderFb for the state at ``t_k``. Every other frame is applied at the current
@@ -41,6 +42,7 @@ from firmware_protocol import (
     ProtocolError,
     ProtocolMessage,
     Sync,
+    decode,
     encode,
     frame_id,
     signal_range,
@@ -83,6 +85,17 @@ class RigState:
     @property
     def velocity_mps(self) -> np.ndarray:
         return self.plant.velocity_mps
+
+
+def _is_valid_sync(frame: can.Message) -> bool:
+    """A SYNC that decodes (id, DLC, CRC, range): only that moves the lockstep clock. A malformed one is
+    delivered like any frame, so the winches reject and count it; its counter is the winches' business."""
+    if frame.arbitration_id != SYNC_ID or frame.is_extended_id:
+        return False
+    try:
+        return isinstance(decode(frame), Sync)
+    except ProtocolError:
+        return False
 
 
 def _kind_name(frame: can.Message) -> str:
@@ -146,6 +159,8 @@ class VirtualRig:
         self._wall_end: float | None = None
         self._now_ns = 0
         self._period_ns = seconds_to_ns(period_s)
+        self._tick_ns = seconds_to_ns(self.firmware[self.nodes[0]].config.tick_s)
+        self._substep_ns = max(self._tick_ns, seconds_to_ns(self.plant.pcfg.max_substep_s))
         self._syncs = 0
         self._rng = np.random.default_rng(self.faults.seed)
         self._inbox: collections.deque[tuple[int, can.Message]] = collections.deque()
@@ -218,21 +233,25 @@ class VirtualRig:
 
     def _arrival_ns(self, frame: can.Message) -> int:
         """Realtime: the rig time a frame reached the bus (its receive timestamp), not when this thread got
-        to it, so a busy machine delays the rig's answers but not the physics of its commands."""
+        to it, so a busy machine delays the rig's answers but not the physics of its commands; on the
+        firmware's tick grid, as a drive takes in frames at its control tick (the four torque commands
+        of a cycle then move the world once, not four times)."""
         wall = self._wall_ns()
-        if not frame.timestamp:
-            return wall
-        arrived = int((frame.timestamp - self._wall_start) * 1e9)
+        arrived = int((frame.timestamp - self._wall_start) * 1e9) if frame.timestamp else wall
+        arrived -= arrived % self._tick_ns
         return min(max(arrived, self._now_ns), wall)
 
     def _run(self) -> None:
-        # One thread does everything, in order: wait for a frame or the next tick, take in every frame
-        # already queued, then (realtime) bring the world up to the wall clock. Draining before advancing
-        # keeps a queued command from being applied after time has moved past its arrival.
-        tick_s = self.firmware[self.nodes[0]].config.tick_s
-        next_tick = time.monotonic() + tick_s
+        # One thread does everything, in order: wait for a frame or the next thing due, take in every
+        # frame already queued, then (realtime) bring the world up to the wall clock. Draining before
+        # advancing keeps a queued command from being applied after time has moved past its arrival.
+        # Realtime wakes only when something is due (a firmware timer on its tick grid, a scheduled
+        # fault, a delayed frame, a trajectory sample) or a frame arrives: the plant is integrated in its
+        # own substeps between those instants, not at every 1 ms tick, which keeps this thread (and the
+        # interpreter lock it shares with an in-process controller) mostly idle.
         while not self._stop.is_set():
-            timeout = max(0.0, next_tick - time.monotonic()) if self.clock == "realtime" else 0.05
+            wake_ns = self._next_wake_ns() if self.clock == "realtime" else None
+            timeout = 0.05 if wake_ns is None else min(0.05, max(0.0, (wake_ns - self._wall_ns()) / 1e9))
             try:
                 frame = self.bus.recv(timeout=timeout)
                 for _ in range(10_000):
@@ -240,10 +259,9 @@ class VirtualRig:
                         break
                     self._on_frame(frame)
                     frame = self.bus.recv(timeout=0.0)
-                if self.clock == "realtime" and time.monotonic() >= next_tick:
+                if wake_ns is not None and self._wall_ns() >= wake_ns:
                     with self._lock:
                         self._advance_to(self._wall_ns())
-                    next_tick = max(next_tick + tick_s, time.monotonic())
             except (can.CanError, OSError) as exc:
                 if self._stop.is_set():
                     return
@@ -251,6 +269,15 @@ class VirtualRig:
                 time.sleep(0.05)
             except Exception:  # noqa: BLE001 - one bad frame must not stop the rig; it is reported
                 self._internal_error(traceback.format_exc())
+
+    def _next_wake_ns(self) -> int:
+        """Realtime: the rig time the world next needs to move (the firmware's timers on its tick), and at
+        least one plant substep after the last move, so that a SYNC finds the world at most a substep
+        behind and is answered without a long integration first."""
+        with self._lock:
+            due = min(self._next_event_ns(), self._next_sample_ns, self._now_ns + self._substep_ns)
+        tick = self._tick_ns
+        return -(-due // tick) * tick
 
     def _internal_error(self, text: str) -> None:
         with self._lock:
@@ -267,9 +294,7 @@ class VirtualRig:
                 return
             self._log(frame, rx=True)
             self._received[_kind_name(frame)] += 1
-            is_sync = (
-                frame.arbitration_id == SYNC_ID and not frame.is_extended_id and not frame.is_error_frame
-            )
+            is_sync = _is_valid_sync(frame)
             if self.clock == "realtime":
                 self._advance_to(self._arrival_ns(frame))
             elif is_sync:

@@ -149,10 +149,9 @@ static bool signals_in_range(enum cdpr_kind kind, const uint8_t *data, size_t le
         struct cdpr_protocol_encoder_fb_n1_t m;
         (void)cdpr_protocol_encoder_fb_n1_unpack(&m, data, len);
         return cdpr_protocol_encoder_fb_n1_crc_is_in_range(m.crc) &&
-               cdpr_protocol_encoder_fb_n1_counter_is_in_range(m.counter) &&
+               cdpr_protocol_encoder_fb_n1_sync_count_is_in_range(m.sync_count) &&
                cdpr_protocol_encoder_fb_n1_position_is_in_range(m.position) &&
-               cdpr_protocol_encoder_fb_n1_velocity_is_in_range(m.velocity) &&
-               cdpr_protocol_encoder_fb_n1_sync_count_is_in_range(m.sync_count);
+               cdpr_protocol_encoder_fb_n1_velocity_is_in_range(m.velocity);
     }
     case CDPR_KIND_TORQUE_CMD: {
         struct cdpr_protocol_torque_cmd_n1_t m;
@@ -197,10 +196,10 @@ enum cdpr_reason cdpr_frame_validate(uint32_t frame_id, bool is_extended, const 
     return CDPR_OK;
 }
 
-enum cdpr_reason cdpr_counter_check(struct cdpr_counter_rx *rx, uint16_t value, uint16_t modulus,
+enum cdpr_reason cdpr_counter_check(struct cdpr_counter_rx *rx, uint16_t value, uint32_t modulus,
                                     uint16_t max_delta)
 {
-    uint16_t delta;
+    uint32_t delta;
     bool was_synced = rx->synced;
     uint16_t last = rx->last;
 
@@ -209,7 +208,7 @@ enum cdpr_reason cdpr_counter_check(struct cdpr_counter_rx *rx, uint16_t value, 
     if (!was_synced) {
         return CDPR_OK;
     }
-    delta = (uint16_t)(((uint32_t)value + modulus - last) % modulus);
+    delta = ((uint32_t)value + modulus - last) % modulus;
     if (delta == 0u) {
         return CDPR_STALE_COUNTER;
     }
@@ -219,10 +218,105 @@ enum cdpr_reason cdpr_counter_check(struct cdpr_counter_rx *rx, uint16_t value, 
     return CDPR_OK;
 }
 
-uint16_t cdpr_counter_next(uint16_t *tx, uint16_t modulus)
+uint16_t cdpr_counter_next(uint16_t *tx, uint32_t modulus)
 {
     uint16_t value = *tx;
 
-    *tx = (uint16_t)((value + 1u) % modulus);
+    *tx = (uint16_t)(((uint32_t)value + 1u) % modulus);
     return value;
+}
+
+uint32_t cdpr_counter_modulus(enum cdpr_kind kind)
+{
+    switch (kind) {
+    case CDPR_KIND_NMT: return CDPR_NMT_COUNTER_MODULUS;
+    case CDPR_KIND_SYNC: return CDPR_SYNC_COUNTER_MODULUS;
+    case CDPR_KIND_EMCY: return CDPR_EMCY_COUNTER_MODULUS;
+    case CDPR_KIND_ENCODER_FB: return CDPR_ENCODER_FB_COUNTER_MODULUS;
+    case CDPR_KIND_TORQUE_CMD: return CDPR_TORQUE_CMD_COUNTER_MODULUS;
+    case CDPR_KIND_STATUS: return CDPR_STATUS_COUNTER_MODULUS;
+    case CDPR_KIND_NONE: break;
+    }
+    return 0u;
+}
+
+uint16_t cdpr_counter_max_delta(enum cdpr_kind kind)
+{
+    switch (kind) {
+    case CDPR_KIND_NMT: return CDPR_NMT_COUNTER_MAX_DELTA;
+    case CDPR_KIND_SYNC: return CDPR_SYNC_COUNTER_MAX_DELTA;
+    case CDPR_KIND_EMCY: return CDPR_EMCY_COUNTER_MAX_DELTA;
+    case CDPR_KIND_ENCODER_FB: return CDPR_ENCODER_FB_COUNTER_MAX_DELTA;
+    case CDPR_KIND_TORQUE_CMD: return CDPR_TORQUE_CMD_COUNTER_MAX_DELTA;
+    case CDPR_KIND_STATUS: return CDPR_STATUS_COUNTER_MAX_DELTA;
+    case CDPR_KIND_NONE: break;
+    }
+    return 0u;
+}
+
+bool cdpr_nmt_is_fail_safe(uint8_t command)
+{
+    return command == CDPR_PROTOCOL_NMT_COMMAND_ESTOP_CHOICE ||
+           command == CDPR_PROTOCOL_NMT_COMMAND_DISARM_CHOICE;
+}
+
+/* The alive counter of a valid frame (EncoderFb: its SyncCount) and, for NMT, its command. */
+static uint16_t frame_counter(enum cdpr_kind kind, const uint8_t *data, size_t len, uint8_t *command_p)
+{
+    *command_p = 0u;
+    switch (kind) {
+    case CDPR_KIND_NMT: {
+        struct cdpr_protocol_nmt_t m;
+        (void)cdpr_protocol_nmt_unpack(&m, data, len);
+        *command_p = m.command;
+        return m.counter;
+    }
+    case CDPR_KIND_SYNC: {
+        struct cdpr_protocol_sync_t m;
+        (void)cdpr_protocol_sync_unpack(&m, data, len);
+        return m.count;
+    }
+    case CDPR_KIND_EMCY: {
+        struct cdpr_protocol_emcy_n1_t m;
+        (void)cdpr_protocol_emcy_n1_unpack(&m, data, len);
+        return m.counter;
+    }
+    case CDPR_KIND_ENCODER_FB: {
+        struct cdpr_protocol_encoder_fb_n1_t m;
+        (void)cdpr_protocol_encoder_fb_n1_unpack(&m, data, len);
+        return m.sync_count;
+    }
+    case CDPR_KIND_TORQUE_CMD: {
+        struct cdpr_protocol_torque_cmd_n1_t m;
+        (void)cdpr_protocol_torque_cmd_n1_unpack(&m, data, len);
+        return m.counter;
+    }
+    case CDPR_KIND_STATUS: {
+        struct cdpr_protocol_status_n1_t m;
+        (void)cdpr_protocol_status_n1_unpack(&m, data, len);
+        return m.counter;
+    }
+    case CDPR_KIND_NONE: break;
+    }
+    return 0u;
+}
+
+enum cdpr_reason cdpr_frame_receive(struct cdpr_counter_rx *rx, uint32_t frame_id, bool is_extended,
+                                    const uint8_t *data, size_t len, bool *apply_p)
+{
+    uint8_t node;
+    uint8_t command;
+    uint16_t counter;
+    enum cdpr_kind kind;
+    enum cdpr_reason reason = cdpr_frame_validate(frame_id, is_extended, data, len);
+
+    *apply_p = false;
+    if (reason != CDPR_OK) {
+        return reason;
+    }
+    kind = cdpr_frame_kind(frame_id, is_extended, &node);
+    counter = frame_counter(kind, data, len, &command);
+    reason = cdpr_counter_check(rx, counter, cdpr_counter_modulus(kind), cdpr_counter_max_delta(kind));
+    *apply_p = reason == CDPR_OK || (kind == CDPR_KIND_NMT && cdpr_nmt_is_fail_safe(command));
+    return reason;
 }

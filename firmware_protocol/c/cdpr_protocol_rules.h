@@ -1,18 +1,21 @@
 /*
  * cdpr_protocol_rules.h - the checksum, counter and validity rules of the cdpr-hil winch protocol.
  *
- * Hand-written companion of the generated cdpr_protocol.{c,h} (from cdpr_protocol.dbc); the
- * Python codec in firmware_protocol/ implements the same rules and tests/protocol checks that
- * both agree on the shared vectors in firmware_protocol/test_vectors.json.
+ * Hand-written companion of the generated cdpr_protocol.{c,h} and cdpr_protocol_params.h (from
+ * cdpr_protocol.dbc); the Python codec in firmware_protocol/ implements the same rules and
+ * tests/protocol checks that both agree on the shared vectors in firmware_protocol/test_vectors.json.
  *
- * Receiving a frame in the firmware:
- *     reason = cdpr_frame_validate(id, is_extended, data, dlc);   id, DLC, CRC, signal ranges
- *     if reason == CDPR_OK: unpack with the generated cdpr_protocol_<msg>_unpack(),
- *         then reason = cdpr_counter_check(&rx[stream], msg.counter, CDPR_COUNTER_MODULUS, 1u);
- *     a frame with reason != CDPR_OK is counted and never applied (NMT e-stop excepted for
- *     counter errors, see README.md).
- * Sending: fill the struct with counter = cdpr_counter_next(&tx[stream], modulus), pack with the
- * generated cdpr_protocol_<msg>_pack(), then cdpr_frame_seal(id, data, dlc).
+ * Receiving a frame in the firmware (rx[stream]: one struct cdpr_counter_rx per CAN id):
+ *     reason = cdpr_frame_receive(&rx[stream], id, is_extended, data, dlc, &apply);
+ *     every reason != CDPR_OK is counted; the frame is applied only if apply is true: it passed
+ *     every check, or it is a fail-safe NMT (ESTOP, DISARM) whose only fault is its counter.
+ *     Then unpack it with the generated cdpr_protocol_<msg>_unpack().
+ * cdpr_frame_receive is cdpr_frame_validate (id, DLC, CRC, signal ranges), then
+ * cdpr_counter_check with the kind's rule (cdpr_counter_modulus, cdpr_counter_max_delta: the DBC's,
+ * CDPR_<KIND>_COUNTER_MODULUS / _MAX_DELTA in cdpr_protocol_params.h), then cdpr_nmt_is_fail_safe.
+ * Sending: fill the struct with counter = cdpr_counter_next(&tx[stream], modulus) (EncoderFb: the
+ * SYNC's count mod CDPR_ENCODER_FB_COUNTER_MODULUS instead), pack with the generated
+ * cdpr_protocol_<msg>_pack(), then cdpr_frame_seal(id, data, dlc).
  */
 #ifndef CDPR_PROTOCOL_RULES_H
 #define CDPR_PROTOCOL_RULES_H
@@ -21,13 +24,13 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "cdpr_protocol_params.h"
+
 #ifdef __cplusplus
 extern "C" {
 #endif
 
 #define CDPR_MAX_NODES (8u)
-#define CDPR_COUNTER_MODULUS (16u)     /* the 4-bit Counter of every frame but SYNC */
-#define CDPR_SYNC_COUNT_MODULUS (256u) /* SYNC.Count is SYNC's counter */
 #define CDPR_WATCHDOG_MS_DEFAULT (50u) /* the DBC's CdprWatchdogMs */
 
 /* Status.Errors / Emcy.Errors bits (firmware_protocol.ErrorBits). */
@@ -102,13 +105,29 @@ enum cdpr_kind cdpr_frame_kind(uint32_t frame_id, bool is_extended, uint8_t *nod
 /* Every stateless check, in the Python codec's order: id, DLC, CRC, each signal's DBC range. */
 enum cdpr_reason cdpr_frame_validate(uint32_t frame_id, bool is_extended, const uint8_t *data, size_t len);
 
-/* Accept value after the stream's previous one or say why not; the value always becomes the
- * new reference, so the stream resynchronises on the next frame. */
-enum cdpr_reason cdpr_counter_check(struct cdpr_counter_rx *rx, uint16_t value, uint16_t modulus,
+/* Accept value after the stream's previous one (a forward jump of 1..max_delta, mod modulus) or say
+ * why not; the value always becomes the new reference, so the stream resynchronises on the next
+ * frame. */
+enum cdpr_reason cdpr_counter_check(struct cdpr_counter_rx *rx, uint16_t value, uint32_t modulus,
                                     uint16_t max_delta);
 
 /* The counter to send next on a stream (starting at 0), advancing it. */
-uint16_t cdpr_counter_next(uint16_t *tx, uint16_t modulus);
+uint16_t cdpr_counter_next(uint16_t *tx, uint32_t modulus);
+
+/* A frame kind's counter rule, from the DBC (cdpr_protocol_params.h); 0 for CDPR_KIND_NONE. */
+uint32_t cdpr_counter_modulus(enum cdpr_kind kind);
+uint16_t cdpr_counter_max_delta(enum cdpr_kind kind);
+
+/* NMT commands applied despite a counter error (firmware_protocol.is_fail_safe): ESTOP and DISARM,
+ * because acting on a stale stop is safe and ignoring a real one is not. */
+bool cdpr_nmt_is_fail_safe(uint8_t command);
+
+/* Every check on a received frame (firmware_protocol.Receiver.receive): cdpr_frame_validate, then
+ * the counter of its stream (rx: this id's state) with the kind's rule. Returns the violation
+ * (CDPR_OK if none); *apply_p says whether to apply the frame: no violation, or a fail-safe NMT
+ * whose only violation is its counter. A frame that fails validation leaves rx as it was. */
+enum cdpr_reason cdpr_frame_receive(struct cdpr_counter_rx *rx, uint32_t frame_id, bool is_extended,
+                                    const uint8_t *data, size_t len, bool *apply_p);
 
 #ifdef __cplusplus
 }

@@ -6,6 +6,8 @@
  *   P <id> <raw> ...                           pack the raw values (DBC order, Crc left out)
  *                                              and seal: the payload as hex
  *   C <modulus> <max_delta> <counter> ...      counter checks of one stream: a reason each
+ *   R <id>:<hex payload> ...                   frames through cdpr_frame_receive, one counter
+ *                                              stream per id: "<reason>:<apply|drop>" each
  *
  * Every node's frame goes through that node's own generated functions.
  */
@@ -63,9 +65,8 @@ static int parse_hex(const char *text, uint8_t *out, size_t cap)
     case CDPR_PROTOCOL_ENCODER_FB_N##N##_FRAME_ID: {                                                      \
         struct cdpr_protocol_encoder_fb_n##N##_t m;                                                       \
         (void)cdpr_protocol_encoder_fb_n##N##_unpack(&m, data, len);                                      \
-        printf("ok EncoderFb %d Crc=%u Counter=%u Position=%ld Velocity=%ld SyncCount=%u\n", N,           \
-               (unsigned)m.crc, (unsigned)m.counter, (long)m.position, (long)m.velocity,                  \
-               (unsigned)m.sync_count);                                                                   \
+        printf("ok EncoderFb %d Crc=%u SyncCount=%u Position=%ld Velocity=%ld\n", N, (unsigned)m.crc,     \
+               (unsigned)m.sync_count, (long)m.position, (long)m.velocity);                               \
         return;                                                                                           \
     }
 #define TORQUE_CMD_DECODE(N)                                                                              \
@@ -126,11 +127,10 @@ static void decode_frame(uint32_t id, const uint8_t *data, size_t len)
     case CDPR_PROTOCOL_ENCODER_FB_N##N##_FRAME_ID: {                    \
         struct cdpr_protocol_encoder_fb_n##N##_t m;                     \
         (void)cdpr_protocol_encoder_fb_n##N##_init(&m);                 \
-        m.counter = (uint8_t)v[0];                                      \
+        m.sync_count = (uint16_t)v[0];                                  \
         m.position = (int32_t)v[1];                                     \
         m.velocity = (int16_t)v[2];                                     \
-        m.sync_count = (uint8_t)v[3];                                   \
-        *want = 4;                                                      \
+        *want = 3;                                                      \
         return cdpr_protocol_encoder_fb_n##N##_pack(out, &m, cap);      \
     }
 #define TORQUE_CMD_PACK(N)                                              \
@@ -172,7 +172,7 @@ static int pack_frame(uint32_t id, const long *v, uint8_t *out, size_t cap, int 
     case CDPR_PROTOCOL_SYNC_FRAME_ID: {
         struct cdpr_protocol_sync_t m;
         (void)cdpr_protocol_sync_init(&m);
-        m.count = (uint8_t)v[0];
+        m.count = (uint16_t)v[0];
         *want = 1;
         return cdpr_protocol_sync_pack(out, &m, cap);
     }
@@ -246,13 +246,34 @@ int main(void)
             print_hex(data, len);
         } else if (strcmp(tok[0], "C") == 0 && n >= 3) {
             struct cdpr_counter_rx rx = {0u, false};
-            uint16_t modulus = (uint16_t)strtoul(tok[1], NULL, 0);
+            uint32_t modulus = (uint32_t)strtoul(tok[1], NULL, 0);
             uint16_t max_delta = (uint16_t)strtoul(tok[2], NULL, 0);
             int i;
 
             for (i = 3; i < n; i++) {
                 uint16_t value = (uint16_t)strtoul(tok[i], NULL, 0);
                 printf("%s%s", i > 3 ? " " : "", cdpr_reason_name(cdpr_counter_check(&rx, value, modulus, max_delta)));
+            }
+            printf("\n");
+        } else if (strcmp(tok[0], "R") == 0 && n >= 2) {
+            static struct cdpr_counter_rx streams[0x800];
+            int i;
+
+            memset(streams, 0, sizeof streams);
+            for (i = 1; i < n; i++) {
+                uint8_t data[64];
+                char *colon = strchr(tok[i], ':');
+                uint32_t id = (uint32_t)strtoul(tok[i], NULL, 0);
+                bool apply = false;
+                enum cdpr_reason reason;
+                int len = colon == NULL ? -1 : parse_hex(colon + 1, data, sizeof data);
+
+                if (len < 0 || id >= 0x800u) {
+                    printf("%sharness_error", i > 1 ? " " : "");
+                    continue;
+                }
+                reason = cdpr_frame_receive(&streams[id], id, false, data, (size_t)len, &apply);
+                printf("%s%s:%s", i > 1 ? " " : "", cdpr_reason_name(reason), apply ? "apply" : "drop");
             }
             printf("\n");
         } else {

@@ -16,7 +16,7 @@ def test_worst_case_frame_bits():
 
 def test_default_design_is_under_half_the_bus_at_200_hz():
     load = busload.bus_load(1_000_000, 200.0, 4)
-    per_cycle = 75 + 4 * 135 + 4 * 95  # SYNC, feedback, command
+    per_cycle = 85 + 4 * 135 + 4 * 95  # SYNC (3 bytes since protocol 1.1), feedback, command
     expected = per_cycle * 200 + 4 * 135 * 10 + 95 * 100 + 4 * 135 * 10  # + status, NMT, EMCY budgets
     assert load.bits_per_s == pytest.approx(expected)
     assert load.load_fraction < 0.5
@@ -38,5 +38,6 @@ def test_load_scales_with_rate_nodes_and_bitrate():
 def test_cli(capsys):
     assert busload.main(["--bitrate", "1000000", "--rate-hz", "100", "200", "500", "--nodes", "4"]) == 0
     out = capsys.readouterr().out
-    assert "| 200 Hz | 1000000 | 4 | 219.3 | 21.9 % |" in out
+    assert "| 200 Hz | 1000000 | 4 | 221.3 | 22.1 % |" in out
+    assert "SYNC | 0x080 | 3 | 85" in out
     assert "EncoderFb | 0x181-0x184 | 8 | 135" in out

@@ -68,6 +68,15 @@ def test_vectors_cover_every_frame_and_reason(vectors):
     assert reasons == {"ok", "unknown_id", "bad_dlc", "bad_crc", "out_of_range"}
     counter_reasons = {r for c in vectors["counters"] for r in c["expect"]}
     assert counter_reasons == {"ok", "stale_counter", "skipped_counter"}
+    assert vectors["protocol"] == fp.PROTOCOL_VERSION
+    # Every counter width of the protocol wraps in the vectors, and TorqueCmd's rule is there.
+    assert {c["modulus"] for c in vectors["counters"]} == {s.counter_modulus for s in all_specs()}
+    assert [256, 3] in [[c["modulus"], c["max_delta"]] for c in vectors["counters"]]
+    verdicts = {e for s in vectors["streams"] for e in s["expect"]}
+    assert {"ok:apply", "stale_counter:apply", "skipped_counter:apply", "stale_counter:drop",
+            "skipped_counter:drop", "bad_crc:drop"} <= verdicts  # fmt: skip
+    kinds = {spec_for_id(fid).kind for s in vectors["streams"] for fid, _ in s["frames"]}
+    assert kinds == set(fp.FrameKind)
 
 
 def _expected_decode(vector):
@@ -109,6 +118,17 @@ def test_c_counter_rules_match_python(harness, vectors):
     assert _run(harness, lines) == [" ".join(c["expect"]) for c in seqs]
 
 
+def test_c_receives_streams_like_python(harness, vectors):
+    """cdpr_frame_receive against Receiver(): validation, each kind's counter rule from the DBC (TorqueCmd
+    accepts 2 lost frames, not 3), and NMT ESTOP and DISARM applied despite a counter error."""
+    streams = vectors["streams"]
+    lines = ["R " + " ".join(f"{fid}:{data}" for fid, data in s["frames"]) for s in streams]
+    got = _run(harness, lines)
+    assert [(s["name"], " ".join(s["expect"])) for s in streams] == [
+        (s["name"], g) for s, g in zip(streams, got, strict=True)
+    ]
+
+
 def test_c_constants_match_python():
     text = (codegen.C_DIR / "cdpr_protocol_rules.h").read_text(encoding="utf-8")
     defines = {
@@ -124,8 +144,29 @@ def test_c_constants_match_python():
         assert defines[f"CDPR_EMCY_{code.name}"] == code.value
     assert defines["CDPR_MAX_NODES"] == fp.MAX_NODES
     assert defines["CDPR_WATCHDOG_MS_DEFAULT"] == fp.network_attribute("CdprWatchdogMs")
-    assert defines["CDPR_COUNTER_MODULUS"] == spec_for_id(fp.frame_id(fp.FrameKind.STATUS, 1)).counter_modulus
-    assert defines["CDPR_SYNC_COUNT_MODULUS"] == spec_for_id(fp.frame_id(fp.FrameKind.SYNC)).counter_modulus
+    params = (codegen.C_DIR / codegen.PARAMS_HEADER).read_text(encoding="utf-8")
+    assert '#include "cdpr_protocol_params.h"' in text
+    generated = {name: int(value) for name, value in re.findall(r"#define (CDPR_\w+) \((\d+)u\)", params)}
+    names = {"NMT": fp.FrameKind.NMT, "SYNC": fp.FrameKind.SYNC, "EMCY": fp.FrameKind.EMERGENCY,
+             "ENCODER_FB": fp.FrameKind.ENCODER_FEEDBACK, "TORQUE_CMD": fp.FrameKind.TORQUE_COMMAND,
+             "STATUS": fp.FrameKind.STATUS}  # fmt: skip
+    for name, kind in names.items():
+        modulus, max_delta = fp.counter_rule(kind)
+        assert generated[f"CDPR_{name}_COUNTER_MODULUS"] == modulus
+        assert generated[f"CDPR_{name}_COUNTER_MAX_DELTA"] == max_delta
+    assert generated["CDPR_TORQUE_CMD_COUNTER_MAX_DELTA"] == fp.TORQUE_COUNTER_MAX_DELTA == 3
+    major, minor = fp.PROTOCOL_VERSION.split(".")
+    assert (generated["CDPR_PROTOCOL_VERSION_MAJOR"], generated["CDPR_PROTOCOL_VERSION_MINOR"]) == (
+        int(major),
+        int(minor),
+    )
+    # Nothing hand-written repeats a counter rule: the rules read the generated names.
+    assert not re.search(r"#define CDPR_\w*(MODULUS|MAX_DELTA)", text)
+
+
+def test_generated_params_header_is_not_stale():
+    current = (codegen.C_DIR / codegen.PARAMS_HEADER).read_text(encoding="utf-8")
+    assert current == codegen.generate_params_header(), "run tools/gen_c_codec.py"
 
 
 def test_generated_c_is_not_stale():

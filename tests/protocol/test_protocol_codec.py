@@ -32,19 +32,19 @@ def _roundtrip(msg):
 def _msgs_at_limits():
     tmin, tmax = fp.TORQUE_MIN_NM, fp.TORQUE_MAX_NM
     yield fp.Sync(0)
-    yield fp.Sync(255)
-    for code, target, counter in itertools.product(fp.NmtCode, (0, 1, 8), (0, 15)):
+    yield fp.Sync(65535)
+    for code, target, counter in itertools.product(fp.NmtCode, (0, 1, 8), (0, 15, 255)):
         yield fp.NmtCommand(code, target, counter)
     for node in NODES:
-        for torque, counter in itertools.product((tmin, -0.001, 0.0, 0.001, tmax), (0, 15)):
+        for torque, counter in itertools.product((tmin, -0.001, 0.0, 0.001, tmax), (0, 15, 255)):
             yield fp.TorqueCommand(node, torque, counter)
         for pos, vel in itertools.product((-(2**27), -1, 0, 2**27 - 1), (-524288.0, -16.0, 0.0, 524272.0)):
-            yield fp.EncoderFeedback(node, pos, vel, sync_count=(pos & 0xFF), counter=node)
+            yield fp.EncoderFeedback(node, pos, vel, sync_count=(pos & 0xFFF))
         for state in fp.DriveState:
             yield fp.Status(node, state, fp.ErrorBits.NONE, 0.0, -128.0, tmin, 0)
             yield fp.Status(node, state, fp.ErrorBits(0xFFFF), 63.75, 127.0, tmax, 15)
         yield fp.Emergency(node, fp.EmcyCode.NONE, fp.ErrorBits.NONE, 0, 0)
-        yield fp.Emergency(node, 0xFFFF, fp.ErrorBits(0xFFFF), 0xFFFF, 15)
+        yield fp.Emergency(node, 0xFFFF, fp.ErrorBits(0xFFFF), 0xFFFF, 255)
 
 
 @pytest.mark.parametrize("msg", list(_msgs_at_limits()), ids=repr)
@@ -58,19 +58,19 @@ def _scaled(lo, hi, scale):
 
 torque = _scaled(-32767, 32767, 0.001)
 node = st.sampled_from(NODES)
-ctr = st.integers(0, 15)
+ctr = st.integers(0, 15)  # Status: 4 bits
+ctr8 = st.integers(0, 255)  # NMT, TorqueCmd, Emcy: 8 bits
 
 MESSAGES = st.one_of(
-    st.builds(fp.Sync, st.integers(0, 255)),
-    st.builds(fp.NmtCommand, st.sampled_from(fp.NmtCode), st.integers(0, 8), ctr),
-    st.builds(fp.TorqueCommand, node, torque, ctr),
+    st.builds(fp.Sync, st.integers(0, 65535)),
+    st.builds(fp.NmtCommand, st.sampled_from(fp.NmtCode), st.integers(0, 8), ctr8),
+    st.builds(fp.TorqueCommand, node, torque, ctr8),
     st.builds(
         fp.EncoderFeedback,
         node,
         st.integers(-(2**27), 2**27 - 1),
         _scaled(-32768, 32767, 16.0),
-        st.integers(0, 255),
-        ctr,
+        st.integers(0, 4095),
     ),
     st.builds(
         fp.Status,
@@ -88,7 +88,7 @@ MESSAGES = st.one_of(
         st.integers(0, 0xFFFF),
         st.integers(0, 0xFFFF).map(fp.ErrorBits),
         st.integers(0, 0xFFFF),
-        ctr,
+        ctr8,
     ),
 )
 
@@ -106,18 +106,21 @@ def test_roundtrip_whole_range(msg):
         fp.TorqueCommand(1, -32.768),  # raw -32768 fits int16 but the DBC excludes it
         fp.TorqueCommand(1, math.nan),
         fp.TorqueCommand(1, math.inf),
-        fp.TorqueCommand(1, 0.0, counter=16),
+        fp.TorqueCommand(1, 0.0, counter=256),
         fp.TorqueCommand(1, 0.0, counter=-1),
+        fp.NmtCommand(fp.NmtCode.ARM, counter=256),
+        fp.Status(1, fp.DriveState.ARMED, fp.ErrorBits.NONE, 24.0, 20.0, 0.0, counter=16),
+        fp.Emergency(1, 0, fp.ErrorBits.NONE, 0, counter=256),
         fp.TorqueCommand(1, True),
         fp.TorqueCommand(1, "1.0"),
-        fp.Sync(256),
+        fp.Sync(65536),
         fp.Sync(-1),
         fp.NmtCommand(fp.NmtCode.ARM, target_node=9),
         fp.NmtCommand(0),
         fp.NmtCommand(5),
         fp.EncoderFeedback(1, 2**27, 0.0, 0),
         fp.EncoderFeedback(1, 0, 524280.0, 0),
-        fp.EncoderFeedback(1, 0, 0.0, 256),
+        fp.EncoderFeedback(1, 0, 0.0, 4096),
         fp.Status(1, 5, fp.ErrorBits.NONE, 24.0, 20.0, 0.0),
         fp.Status(1, fp.DriveState.ARMED, fp.ErrorBits(0x10000), 24.0, 20.0, 0.0),
         fp.Status(1, fp.DriveState.ARMED, fp.ErrorBits.NONE, 64.0, 20.0, 0.0),
@@ -192,9 +195,12 @@ def test_decode_reasons():
     assert fp.decode(good) == fp.TorqueCommand(2, 1.5, 7)
 
 
-def test_reserved_bits_are_ignored_and_unknown_error_bits_kept():
+def test_every_payload_bit_is_a_signal_and_unknown_error_bits_kept():
+    # Protocol 1.1 has no reserved bits: the 8-bit counters take byte 1 whole.
+    for spec in fp.frames.all_specs():
+        assert sum(s.length for s in spec.message.signals) == 8 * spec.length, spec.message.name
     fid = fp.frame_id(fp.FrameKind.TORQUE_COMMAND, 1)
-    assert fp.decode(_frame(fid, seal(fid, b"\0\xf3\x10\x00"))) == fp.TorqueCommand(1, 0.016, 3)
+    assert fp.decode(_frame(fid, seal(fid, b"\0\xf3\x10\x00"))) == fp.TorqueCommand(1, 0.016, 0xF3)
     msg = fp.Status(3, fp.DriveState.FAULT, fp.ErrorBits(1 << 15) | fp.ErrorBits.OVERTEMP, 48.0, 90.0, -1.0)
     assert _roundtrip(msg) is not None
     assert fp.decode(fp.encode(msg)).errors & (1 << 15)

@@ -11,14 +11,36 @@ from firmware_protocol.counters import counter_verdict
 DS, NMT, EB = fp.DriveState, fp.NmtCode, fp.ErrorBits
 
 
+def _wrap(tx, msg, n):
+    return [getattr(tx.stamp(msg), msg.COUNTER_FIELD) for _ in range(n)]
+
+
 def test_counter_tx_wraps_per_id():
     tx = fp.CounterTx()
-    got = [tx.stamp(fp.TorqueCommand(1, 0.0)).counter for _ in range(18)]
-    assert got == list(range(16)) + [0, 1]
+    assert _wrap(tx, fp.TorqueCommand(1, 0.0), 258) == list(range(256)) + [0, 1]  # 8 bits
     assert tx.stamp(fp.TorqueCommand(2, 0.0)).counter == 0  # another node: another stream
-    assert [tx.stamp(fp.Sync(0)).count for _ in range(257)][-2:] == [255, 0]
+    assert _wrap(tx, fp.NmtCommand(NMT.ARM), 257)[-2:] == [255, 0]
+    emcy = fp.Emergency(1, fp.EmcyCode.NONE, EB.NONE, 0)
+    assert _wrap(tx, emcy, 257)[-2:] == [255, 0]
+    status = fp.Status(1, DS.ARMED, EB.NONE, 48.0, 30.0, 0.0)
+    assert _wrap(tx, status, 17)[-2:] == [15, 0]  # Status keeps its 4 bits
+    assert _wrap(tx, fp.Sync(0), 65537)[-3:] == [65534, 65535, 0]  # 16 bits
     tx.reset()
     assert tx.stamp(fp.TorqueCommand(1, 0.0)).counter == 0
+
+
+def test_encoder_feedback_counts_with_the_sync_it_answers():
+    """EncoderFb has no counter of its own: its SyncCount (the low 12 bits of the SYNC's count) is it."""
+    fb = fp.EncoderFeedback(1, 0, 0.0, sync_count=4095)
+    assert fp.CounterTx().stamp(fb) == fb
+    assert fp.FEEDBACK_SYNC_COUNT_MODULUS == 4096 and fp.SYNC_COUNT_MODULUS == 65536
+    rx = fp.CounterRx()
+    for count in (4094, 4095, 0, 1):
+        rx.check(fp.EncoderFeedback(1, 0, 0.0, count))
+    with pytest.raises(fp.ProtocolError, match="stale_counter"):
+        rx.check(fp.EncoderFeedback(1, 0, 0.0, 1))
+    # The old 8-bit alias: 256 SYNCs later is another 12-bit count.
+    assert counter_verdict(5, (5 + 256) % 4096, 4096) is fp.Reason.SKIPPED_COUNTER
 
 
 def test_counter_rx_rules():
@@ -27,7 +49,7 @@ def test_counter_rx_rules():
     verdicts = []
     for c in seq:
         try:
-            rx.check(fp.TorqueCommand(1, 0.0, c))
+            rx.check(fp.Status(1, DS.ARMED, EB.NONE, 48.0, 30.0, 0.0, c))  # +1 only
             verdicts.append("ok")
         except fp.ProtocolError as exc:
             verdicts.append(exc.reason.value)
@@ -46,12 +68,15 @@ def test_counter_rx_streams_are_per_id_and_resettable():
     rx.check(fp.TorqueCommand(2, 0.0, 3))
 
 
-def test_sync_count_is_a_mod_256_counter():
+def test_sync_count_is_a_mod_65536_counter():
     rx = fp.CounterRx()
-    for count in (254, 255, 0, 1):
+    for count in (65534, 65535, 0, 1):
         rx.check(fp.Sync(count))
+    rx.check(fp.Sync(4))  # 2 lost SYNCs
     with pytest.raises(fp.ProtocolError, match="skipped_counter"):
         rx.check(fp.Sync(17))
+    with pytest.raises(fp.ProtocolError, match="skipped_counter"):
+        rx.check(fp.Sync(17 + 256))  # the old 8-bit alias is another count
 
 
 def test_max_delta():
@@ -62,14 +87,55 @@ def test_max_delta():
         fp.CounterRx(max_delta=0)
 
 
+def _verdicts(rx, msgs):
+    out = []
+    for msg in msgs:
+        try:
+            rx.check(msg)
+            out.append("ok")
+        except fp.ProtocolError as exc:
+            out.append(exc.reason.value)
+    return out
+
+
+def test_torque_commands_tolerate_two_lost_frames_not_three():
+    """The protocol's rule from the DBC (CdprCounterMaxDelta 3 on TorqueCmd, AUTOSAR E2E MaxDeltaCounter):
+    up to 2 lost commands between two accepted ones, across the 8-bit wrap. SYNC has the same rule (a
+    winch that rejected the SYNC after a lost one would not answer it either); every other stream +1."""
+    assert fp.TORQUE_COUNTER_MAX_DELTA == 3
+    assert fp.counter_rule(fp.FrameKind.TORQUE_COMMAND) == (256, 3)
+    assert fp.counter_rule(fp.FrameKind.SYNC) == (65536, 3)
+    for kind in set(fp.FrameKind) - {fp.FrameKind.TORQUE_COMMAND, fp.FrameKind.SYNC}:
+        assert fp.counter_rule(kind)[1] == 1, kind
+    seq = [250, 251, 253, 0, 4, 5, 5, 6]  # +1, 1 lost, 2 lost (the wrap), 3 lost, +1, repeat, +1
+    got = _verdicts(fp.CounterRx(), [fp.TorqueCommand(1, 0.0, c) for c in seq])
+    assert got == ["ok", "ok", "ok", "ok", "skipped_counter", "ok", "stale_counter", "ok"]
+    # The same jumps on the NMT stream: +1 only.
+    got = _verdicts(fp.CounterRx(), [fp.NmtCommand(NMT.CLEAR_ERRORS, 0, c) for c in seq])
+    skipped = "skipped_counter"
+    assert got == ["ok", "ok", skipped, skipped, skipped, "ok", "stale_counter", "ok"]
+    # A receiver may be more tolerant than the protocol on every stream (the controller is).
+    got = _verdicts(fp.CounterRx(max_delta=4), [fp.TorqueCommand(1, 0.0, c) for c in seq])
+    assert got == ["ok", "ok", "ok", "ok", "ok", "ok", "stale_counter", "ok"]
+
+
+def test_a_torque_command_replayed_16_frames_later_is_rejected():
+    """The 4-bit alias of protocol 1.0: 16 frames later is now a jump of 16, not 0."""
+    rx = fp.CounterRx()
+    for c in range(20):
+        rx.check(fp.TorqueCommand(1, 0.0, c))
+    with pytest.raises(fp.ProtocolError, match="skipped_counter"):
+        rx.check(fp.TorqueCommand(1, 0.0, (20 - 16) % 256))
+
+
 def test_receiver_counts_and_rejects():
     rx, tx = fp.Receiver(), fp.CounterTx()
-    frames = [fp.encode(tx.stamp(fp.TorqueCommand(1, 0.1))) for _ in range(3)]
+    frames = [fp.encode(tx.stamp(fp.TorqueCommand(1, 0.1))) for _ in range(5)]
     assert rx.receive(frames[0]).torque_nm == 0.1
     with pytest.raises(fp.ProtocolError, match="skipped_counter"):
-        rx.receive(frames[2])
+        rx.receive(frames[4])  # 3 lost
     with pytest.raises(fp.ProtocolError, match="stale_counter"):
-        rx.receive(frames[2])
+        rx.receive(frames[4])
     bad = frames[1]
     bad.data[0] ^= 1
     with pytest.raises(fp.ProtocolError, match="bad_crc"):
@@ -78,15 +144,28 @@ def test_receiver_counts_and_rejects():
     assert rx.violations == {fp.Reason.SKIPPED_COUNTER: 1, fp.Reason.STALE_COUNTER: 1, fp.Reason.BAD_CRC: 1}
 
 
-def test_estop_is_applied_despite_a_counter_error():
+def test_estop_and_disarm_are_applied_despite_a_counter_error():
     rx = fp.Receiver()
     rx.receive(fp.encode(fp.NmtCommand(NMT.ARM, 0, counter=4)))
-    with pytest.raises(fp.ProtocolError):
-        rx.receive(fp.encode(fp.NmtCommand(NMT.DISARM, 0, counter=4)))
+    disarm = rx.receive(fp.encode(fp.NmtCommand(NMT.DISARM, 0, counter=4)))  # a counter collision
+    assert disarm.command is NMT.DISARM
     estop = rx.receive(fp.encode(fp.NmtCommand(NMT.ESTOP, 0, counter=9)))
     assert estop.command is NMT.ESTOP
-    assert rx.rejected == 1 and rx.violations[fp.Reason.STALE_COUNTER] == 1
-    assert rx.violations[fp.Reason.SKIPPED_COUNTER] == 1
+    with pytest.raises(fp.ProtocolError, match="stale_counter"):
+        rx.receive(fp.encode(fp.NmtCommand(NMT.ARM, 0, counter=9)))  # ARM is never fail-safe
+    with pytest.raises(fp.ProtocolError, match="skipped_counter"):
+        rx.receive(fp.encode(fp.NmtCommand(NMT.CLEAR_ERRORS, 0, counter=20)))
+    # Every violation is counted; only the ARM and the CLEAR_ERRORS are rejected.
+    assert rx.rejected == 2
+    assert rx.violations == {fp.Reason.STALE_COUNTER: 2, fp.Reason.SKIPPED_COUNTER: 2}
+    assert {NMT.ESTOP, NMT.DISARM} == fp.FAIL_SAFE_COMMANDS
+    assert [fp.is_fail_safe(fp.NmtCommand(c)) for c in NMT] == [False, True, True, False]
+    assert not fp.is_fail_safe(fp.TorqueCommand(1, 0.0))
+    # A fail-safe command must still pass the other checks: a bad CRC is dropped.
+    bad = fp.encode(fp.NmtCommand(NMT.ESTOP, 0, counter=21))
+    bad.data[0] ^= 1
+    with pytest.raises(fp.ProtocolError, match="bad_crc"):
+        rx.receive(bad)
 
 
 @pytest.mark.parametrize(

@@ -94,13 +94,46 @@ def test_senders_and_receivers():
             assert receivers == {"Controller"}
 
 
+# Protocol 1.1: 8-bit alive counters where the frame has room, Status's 4 (its other bits are all used),
+# SYNC's 16-bit count, and EncoderFb's 12-bit SyncCount (the low bits of the SYNC's count) as its counter.
+COUNTER_BITS = {
+    FrameKind.NMT: 8,
+    FrameKind.SYNC: 16,
+    FrameKind.EMERGENCY: 8,
+    FrameKind.ENCODER_FEEDBACK: 12,
+    FrameKind.TORQUE_COMMAND: 8,
+    FrameKind.STATUS: 4,
+}
+
+
+def test_version_and_the_1_1_layouts():
+    assert database().version == "cdpr-hil winch protocol 1.1" and fp.PROTOCOL_VERSION == "1.1"
+
+    def layout(kind):
+        node = 0 if kind in BROADCAST_KINDS else 1
+        msg = database().get_message_by_frame_id(fp.frame_id(kind, node))
+        return msg.length, [(s.name, s.start, s.length, s.is_signed) for s in msg.signals]
+
+    assert layout(FrameKind.SYNC) == (3, [("Crc", 0, 8, False), ("Count", 8, 16, False)])
+    feedback = [("Crc", 0, 8, False), ("SyncCount", 8, 12, False), ("Position", 20, 28, True),
+                ("Velocity", 48, 16, True)]  # fmt: skip
+    assert layout(FrameKind.ENCODER_FEEDBACK) == (8, feedback)
+    assert layout(FrameKind.TORQUE_COMMAND) == (4, [("Crc", 0, 8, False), ("Counter", 8, 8, False),
+                                                    ("Torque", 16, 16, True)])  # fmt: skip
+    assert layout(FrameKind.STATUS)[1][1:3] == [("Counter", 8, 4, False), ("State", 12, 4, False)]
+    # A receiver tolerates 2 lost frames on the per-cycle streams the winches receive, none elsewhere.
+    for spec in all_specs():
+        want = 3 if spec.kind in (FrameKind.TORQUE_COMMAND, FrameKind.SYNC) else 1
+        assert spec.counter_max_delta == want, spec.message.name
+
+
 def test_every_frame_starts_with_crc_and_counter():
     for spec in all_specs():
         crc, counter = spec.message.signals[0], spec.message.signals[1]
         assert (crc.name, crc.start, crc.length, crc.is_signed) == ("Crc", 0, 8, False)
         assert counter.start == 8 and not counter.is_signed
         assert counter.name == spec.counter_signal
-        assert counter.length == (8 if spec.kind is FrameKind.SYNC else 4)
+        assert counter.length == COUNTER_BITS[spec.kind], spec.message.name
         assert all(s.byte_order == "little_endian" for s in spec.message.signals)
         assert spec.length <= 8
         assert all(s.comment for s in spec.message.signals) and spec.message.comment

@@ -27,6 +27,7 @@ from cdpr_hil.closed_loop import hover_start
 from cdpr_hil.config import RigConfig
 from cdpr_hil.rig_sim import open_bus
 from firmware_protocol import (
+    FEEDBACK_SYNC_COUNT_MODULUS,
     CounterTx,
     DriveState,
     Emergency,
@@ -89,7 +90,7 @@ class Commander:
         deadline = time.monotonic() + timeout_s
         while waiting - set(got) and time.monotonic() < deadline:
             fb = self._poll_one(deadline - time.monotonic())
-            if isinstance(fb, EncoderFeedback) and fb.sync_count == msg.count:
+            if isinstance(fb, EncoderFeedback) and fb.sync_count == msg.count % FEEDBACK_SYNC_COUNT_MODULUS:
                 got[fb.node] = fb
         return got
 
