@@ -82,6 +82,7 @@ class LoopConfig:
     home_tolerance_m: float = 0.005
     pose_margin_m: float = 0.05  # beyond the height limits (and the winches' footprint) is a fault
     arm_timeout_s: float = 0.5
+    arm_resend_s: float = 0.12  # > one heartbeat (100 ms): ARM again while a winch still says DISARMED
     check_cycles: int = 5  # consistent readings at home before arming
     disarm_timeout_s: float = 0.35  # > 3 heartbeats: DISARM is resent until every winch confirms
     winch_clearance_m: float = 0.01  # an estimate closer than this below the lowest winch is out of bounds
@@ -451,13 +452,21 @@ class HilLoop:
         self.winches.nmt(fp.NmtCode.ARM)
         self._write(self.torque, state)
         deadline = self._t() + self.lc.arm_timeout_s
+        resend_cycles = max(1, int(round(self.lc.arm_resend_s / self.h)))
+        waited = 0
         while True:
             self.cycles += 1
             self._wait_for_cycle()
             state, _ = self._read_estimate()
-            self._write(self.torque, state)
             if all(s == fp.DriveState.ARMED for s in self.winches.states().values()):
+                self._write(self.torque, state)
                 break
+            waited += 1
+            if waited % resend_cycles == 0:
+                # A winch whose heartbeat still says DISARMED lost the ARM (or it was rejected): ARM again.
+                # An armed winch ignores it; ARM cannot arm a winch in FAULT or ESTOP.
+                self.winches.nmt(fp.NmtCode.ARM)
+            self._write(self.torque, state)
             if self._t() > deadline:
                 not_armed = {n: (s.name if s else "silent") for n, s in self.winches.states().items()}
                 raise LoopFault(

@@ -272,6 +272,23 @@ def test_the_stop_path_confirms_every_winch_disarmed(cfg: RigConfig) -> None:
     assert run.summary["faults"] == [] and run.summary["transitions"][-1]["why"] == "disarmed"
 
 
+def test_a_lost_arm_is_sent_again_until_every_winch_confirms(cfg: RigConfig) -> None:
+    """The run's first ARM is lost on the wire: the heartbeats still say DISARMED, the loop sends ARM
+    again and flies (it used to end in arm_refused: the campaign's 5 % frame-loss row)."""
+    dropped = []
+
+    def drop(msg: can.Message) -> bool:
+        if msg.arbitration_id == fc.NMT_ID and fp.decode(msg).command == fp.NmtCode.ARM and not dropped:
+            dropped.append(msg)
+            return True
+        return False
+
+    run = fc.fly_case(cfg, fc.FAST, FigureEight(), 0.3, drop=drop, settle_cycles=0)
+    assert len(dropped) == 1
+    assert run.summary["faults"] == [], run.summary["faults"]
+    assert run.summary["steps"] == round(0.3 / H)
+
+
 def test_a_stop_requested_before_arming_never_arms(cfg: RigConfig, tmp_path: Path) -> None:
     """SIGTERM or Ctrl-C before the loop has armed: it stops there and never sends ARM."""
     log = tmp_path / "ctl.log"
