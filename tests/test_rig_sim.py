@@ -628,3 +628,24 @@ def test_drum_inertia_and_friction_ride_along(make_rig: RigFactory, cfg: RigConf
     _arm(c2, hover)
     _fly(c2, np.tile(_quantised(hover * 1.04), (30, 1)))
     assert 0.0 < rig.state.position_m[2] + 0.5 < ideal.state.position_m[2] + 0.5
+
+
+def test_a_realtime_rigs_thread_runs_at_its_priority_or_says_why_not(cfg: RigConfig) -> None:
+    """Realtime, the rig's own thread asks for SCHED_FIFO (priority 40, below the controller's 50) so that
+    it answers like hardware; only that thread: the caller's stays as it was."""
+    import os
+    import threading
+
+    before = os.sched_getscheduler(0)
+    bus = can.Bus(interface="virtual", channel="rig-priority")
+    with VirtualRig(cfg, bus, clock="realtime", period_s=0.01) as rig:
+        time.sleep(0.05)
+        thread = next(t for t in threading.enumerate() if t.name == "rig-sim-realtime")
+        if rig.notes:
+            assert "SCHED_FIFO" in rig.notes[0]
+        else:
+            assert os.sched_getscheduler(thread.native_id) == os.SCHED_FIFO
+            assert os.sched_getparam(thread.native_id).sched_priority == 40
+        assert os.sched_getscheduler(0) == before
+    assert rig.summary()["notes"] == rig.notes
+    bus.shutdown()

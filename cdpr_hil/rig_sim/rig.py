@@ -21,6 +21,7 @@ from __future__ import annotations
 import collections
 import json
 import math
+import os
 import threading
 import time
 import traceback
@@ -67,6 +68,9 @@ class RigSimConfig:
     plant: PlantConfig = field(default_factory=PlantConfig)
     counts_at_home: tuple[int, ...] | None = None  # encoder readings at the home pose (default all 0)
     trajectory_max_samples: int = 100_000  # beyond it the summary's trajectory is thinned 2:1
+    # Realtime: the rig's thread at SCHED_FIFO priority 40 where permitted (below the controller's 50), so
+    # that it answers like hardware rather than like a process among others; 0 leaves it as it is.
+    realtime_priority: int = 40
 
 
 @dataclass(frozen=True)
@@ -180,6 +184,7 @@ class VirtualRig:
         self._echoes = 0
         self._events: list[dict] = []
         self._internal_errors: list[str] = []
+        self.notes: list[str] = []  # what realtime could not get (e.g. its scheduling priority)
         self._plant_faults_seen = 0
         self._trajectory: list[list[float]] = []
         self._trajectory_stride = 1
@@ -249,6 +254,11 @@ class VirtualRig:
         # fault, a delayed frame, a trajectory sample) or a frame arrives: the plant is integrated in its
         # own substeps between those instants, not at every 1 ms tick, which keeps this thread (and the
         # interpreter lock it shares with an in-process controller) mostly idle.
+        if self.clock == "realtime" and self.sim.realtime_priority > 0:
+            try:  # this thread only (pid 0): it ends with the rig
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.sim.realtime_priority))
+            except (AttributeError, OSError) as exc:
+                self.notes.append(f"SCHED_FIFO not available for the rig's thread ({exc})")
         while not self._stop.is_set():
             wake_ns = self._next_wake_ns() if self.clock == "realtime" else None
             timeout = 0.05 if wake_ns is None else min(0.05, max(0.0, (wake_ns - self._wall_ns()) / 1e9))
@@ -612,6 +622,7 @@ class VirtualRig:
                     "samples": [list(r) for r in self._trajectory],
                 },
                 "internal_errors": list(self._internal_errors),
+                "notes": list(self.notes),
             }
 
     def write_summary(self, path: str | Path) -> None:
