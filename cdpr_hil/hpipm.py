@@ -37,6 +37,20 @@ What this module does beyond HPIPM's public API, and how it is guarded:
   ``dvec``s). The constructor checks that layout (struct size, pointers inside our own buffer, vector
   sizes and contiguity) and that raw reads agree with the public getters; any mismatch raises
   :class:`HpipmUnavailable` before anything is written.
+- Partial condensing (``condensing_block``, HPIPM's ``d_part_cond_qp_*``): ``d_part_cond_qp_arg`` and
+  ``_ws`` have no exported strsize. They are created in a 256-byte block filled with a guard pattern;
+  create must leave all but the first 24 (arg) / 16 (ws) bytes alone, and the pointer, N2 and memsize
+  fields it wrote must be the memory we gave and the public memsizes. The condensed dimensions are read
+  back through the public getters and checked against the documented rule. ``expand_sol`` takes five
+  arguments in this build (no ``part_dense_qp``; checked by disassembly, tested). ``cond_sol`` does not
+  round-trip the slacks and their multipliers through ``expand_sol`` here, so the full-space → condensed
+  iterate map (for warm and hot starts) is learnt from ``expand_sol`` itself on a random iterate, on
+  the box/soft structure HPIPM holds, and checked on a second one (:class:`_PartialCondensing`).
+
+Measured (tools/bench_nmpc.py, this project's 2-core machine, N = 100): partial condensing makes an IPM
+iteration ≈ 20 % cheaper at block size 2–4, but condensing costs ≈ 0.2–0.4 ms (``cond_rhs`` alone ≈ 25
+µs); :meth:`OcpQpSolver.condense_matrices` and ``touch(matrices_of_first_stage_only=True)`` let a caller
+condense ahead of time (the RTI's preparation) and pay only stage 0 and the vectors in the solve.
 """
 
 from __future__ import annotations
@@ -139,7 +153,7 @@ _SIGNATURES: dict[str, tuple[type | None, list[type]]] = {
         f"d_ocp_qp_ipm_arg_set_{n}": (None, [_P, _P])
         for n in (
             "iter_max", "tol_stat", "tol_eq", "tol_ineq", "tol_comp", "mu0", "reg_prim", "warm_start",
-            "ric_alg", "comp_res_exit", "comp_dual_sol_eq", "lam0_min", "t0_min",
+            "ric_alg", "comp_res_exit", "comp_dual_sol_eq", "lam0_min", "t0_min", "pred_corr", "split_step",
         )
     },
     "d_ocp_qp_ipm_ws_strsize": (_SZ, []),
@@ -150,6 +164,18 @@ _SIGNATURES: dict[str, tuple[type | None, list[type]]] = {
     "d_ocp_qp_ipm_get_status": (None, [_P, _P]),
     "d_ocp_qp_ipm_get_iter": (None, [_P, _P]),
     **{f"d_ocp_qp_ipm_get_max_res_{n}": (None, [_P, _P]) for n in ("stat", "eq", "ineq", "comp")},
+    # partial condensing (HPIPM's d_part_cond_qp_*); expand_sol takes 5 arguments in this build
+    "d_part_cond_qp_compute_block_size": (None, [_I, _I, _P]),
+    "d_part_cond_qp_compute_dim": (None, [_P, _P, _P]),
+    "d_part_cond_qp_arg_memsize": (_SZ, [_I]),
+    "d_part_cond_qp_arg_create": (None, [_I, _P, _P]),
+    "d_part_cond_qp_arg_set_default": (None, [_P]),
+    "d_part_cond_qp_arg_set_ric_alg": (None, [_I, _P]),
+    "d_part_cond_qp_ws_memsize": (_SZ, [_P, _P, _P, _P]),
+    "d_part_cond_qp_ws_create": (None, [_P, _P, _P, _P, _P, _P]),
+    "d_part_cond_qp_cond": (None, [_P, _P, _P, _P]),
+    "d_part_cond_qp_cond_rhs": (None, [_P, _P, _P, _P]),
+    "d_part_cond_qp_expand_sol": (None, [_P, _P, _P, _P, _P]),
 }  # fmt: skip
 
 # Facts about this build's structs (HPIPM/BLASFEO headers), checked at run time before use.
@@ -157,6 +183,13 @@ _SOL_STRSIZE = 56  # {dim*, ux*, pi*, lam*, t*, misc*, size_t memsize}
 _DVEC_SIZE = 32  # struct blasfeo_dvec {double *mem; double *pa; int m; int pm; int/size_t memsize}
 _DVEC_PA_OFFSET = 8
 _DVEC_M_OFFSET = 16
+# struct d_part_cond_qp_arg {d_cond_qp_arg *cond_arg; int N2; size_t memsize} and struct d_part_cond_qp_ws
+# {d_cond_qp_ws *cond_workspace; size_t memsize}: their strsize functions are not exported. They are
+# created inside a larger guarded block, and what create wrote is checked (see _PartialCondensing).
+_PART_COND_ARG_SIZE = 24
+_PART_COND_WS_SIZE = 16
+_STRUCT_GUARD_SIZE = 256
+_GUARD_BYTE = 0xA5
 
 
 class _Lib:
@@ -346,6 +379,7 @@ _FIELDS: dict[str, tuple[str, object, bool]] = {
 }
 _USER_FIELDS = tuple(f for f in _FIELDS if f not in ("idxs_rev", "ls", "us"))
 _BOUNDS = ("lbx", "ubx", "lbu", "ubu", "lg", "ug")
+_BOUND_PAIRS = (("lbu", "ubu"), ("lbx", "ubx"), ("lg", "ug"))
 _INDEX_FIELDS = ("idxbx", "idxbu", "idxs")
 
 
@@ -410,6 +444,197 @@ class _StageBuffer:
         return self.flat[self.offsets[i0] : self.offsets[i1 + 1]].reshape((i1 - i0 + 1, *self.shapes[i0]))
 
 
+def _guarded_struct(lib: _Lib, size: int, create: object, what: str) -> _Memory:
+    """Run ``create(address)`` on a guarded block; check it wrote only inside the first ``size`` bytes."""
+    block = _Memory(_STRUCT_GUARD_SIZE)
+    ctypes.memset(block.address, _GUARD_BYTE, _STRUCT_GUARD_SIZE)
+    create(block.address)  # type: ignore[operator]
+    tail = ctypes.string_at(block.address + size, _STRUCT_GUARD_SIZE - size)
+    if tail != bytes([_GUARD_BYTE]) * len(tail):
+        raise HpipmUnavailable(
+            f"{lib.path}: struct {what} is larger than the {size} bytes this binding knows"
+        )
+    return block
+
+
+class _PartialCondensing:
+    """HPIPM's partial condensing of an OCP QP into ``ceil(N / block)`` stages of up to ``block`` stages.
+
+    Holds the condensed QP and its solution. The IPM runs on the condensed QP; :meth:`expand` writes its
+    iterate into the full QP's solution, and :meth:`gather` maps a full-space iterate (e.g. a shifted one)
+    back, so that warm and hot starts keep working on the full-space iterate. The gather map is learnt
+    from ``expand`` itself (every condensed entry is copied to exactly one full-space entry; the states
+    inside a block and their π are recomputed) and checked on a second random iterate.
+    """
+
+    def __init__(
+        self, lib: _Lib, dims: OcpQpDims, dim: int, qp: int, sol: int, block: int, ric_alg: int
+    ) -> None:
+        if block < 1:
+            raise ValueError(f"condensing_block must be ≥ 1, got {block}")
+        self._lib = lib
+        N = dims.N
+        # stage 0 alone, then blocks of `block` stages: a feedback that changes only stage 0's matrices
+        # (and any vector) then needs no new condensing of the matrices (see refresh_first_stage)
+        self.n2 = n2 = 1 + -(-(N - 1) // block)
+        self._full_qp, self._full_sol = qp, sol
+        self._block_size = (ctypes.c_int * (n2 + 1))()
+        self._block_size[0] = 1
+        rest = ctypes.addressof(self._block_size) + ctypes.sizeof(ctypes.c_int)
+        lib.d_part_cond_qp_compute_block_size(N - 1, n2 - 1, rest)
+        sizes = list(self._block_size)
+        if sum(sizes[:n2]) != N or sizes[n2] != 0 or min(sizes[:n2]) < 1:
+            raise HpipmUnavailable(f"{lib.path}: unexpected partial-condensing block sizes {sizes}")
+        bs_addr = ctypes.addressof(self._block_size)
+
+        self._dim_str = _Memory(lib.d_ocp_qp_dim_strsize())
+        self._dim_mem = _Memory(lib.d_ocp_qp_dim_memsize(n2))
+        self.dim = self._dim_str.address
+        lib.d_ocp_qp_dim_create(n2, self.dim, self._dim_mem.address)
+        lib.d_part_cond_qp_compute_dim(dim, bs_addr, self.dim)
+        self.sizes = self._read_dims()
+        self._check_dims(dims, sizes)
+
+        self._arg_mem = _Memory(lib.d_part_cond_qp_arg_memsize(n2))
+        self._arg_str = _guarded_struct(
+            lib,
+            _PART_COND_ARG_SIZE,
+            lambda a: lib.d_part_cond_qp_arg_create(n2, a, self._arg_mem.address),
+            "d_part_cond_qp_arg",
+        )
+        self.arg = self._arg_str.address
+        ptr, n2_read, memsize = (
+            ctypes.c_void_p.from_address(self.arg).value,
+            ctypes.c_int.from_address(self.arg + 8).value,
+            ctypes.c_size_t.from_address(self.arg + 16).value,
+        )
+        if (ptr, n2_read, memsize) != (self._arg_mem.address, n2, lib.d_part_cond_qp_arg_memsize(n2)):
+            raise HpipmUnavailable(f"{lib.path}: unexpected d_part_cond_qp_arg layout")
+        lib.d_part_cond_qp_arg_set_default(self.arg)
+        lib.d_part_cond_qp_arg_set_ric_alg(ric_alg, self.arg)
+
+        ws_size = lib.d_part_cond_qp_ws_memsize(dim, bs_addr, self.dim, self.arg)
+        self._ws_mem = _Memory(ws_size)
+        self._ws_str = _guarded_struct(
+            lib,
+            _PART_COND_WS_SIZE,
+            lambda w: lib.d_part_cond_qp_ws_create(dim, bs_addr, self.dim, self.arg, w, self._ws_mem.address),
+            "d_part_cond_qp_ws",
+        )
+        self.ws = self._ws_str.address
+        ptr, memsize = (
+            ctypes.c_void_p.from_address(self.ws).value,
+            ctypes.c_size_t.from_address(self.ws + 8).value,
+        )
+        if (ptr, memsize) != (self._ws_mem.address, ws_size):
+            raise HpipmUnavailable(f"{lib.path}: unexpected d_part_cond_qp_ws layout")
+
+        self._qp_str = _Memory(lib.d_ocp_qp_strsize())
+        self._qp_mem = _Memory(lib.d_ocp_qp_memsize(self.dim))
+        self.qp = self._qp_str.address
+        lib.d_ocp_qp_create(self.dim, self.qp, self._qp_mem.address)
+        self._sol_str = _Memory(lib.d_ocp_qp_sol_strsize())
+        self._sol_mem = _Memory(lib.d_ocp_qp_sol_memsize(self.dim))
+        self.sol = self._sol_str.address
+        lib.d_ocp_qp_sol_create(self.dim, self.sol, self._sol_mem.address)
+        z = self.sizes
+        self.vectors = _solution_vectors(
+            lib.path, self.sol, self._sol_mem, self.dim, z["nu"], z["nx"], z["nb"], z["ng"], z["ns"]
+        )[:4]
+        self._maps: tuple[np.ndarray, ...] = ()
+
+    def _read_dims(self) -> dict[str, list[int]]:
+        lib, c = self._lib, ctypes.c_int(0)
+        out: dict[str, list[int]] = {}
+        for name in ("nx", "nu", "nbx", "nbu", "ng", "ns"):
+            getter = getattr(lib, f"d_ocp_qp_dim_get_{name}")
+            values = []
+            for k in range(self.n2 + 1):
+                getter(self.dim, k, ctypes.addressof(c))
+                values.append(int(c.value))
+            out[name] = values
+        out["nb"] = [a + b for a, b in zip(out["nbx"], out["nbu"], strict=True)]
+        return out
+
+    def _check_dims(self, d: OcpQpDims, block_size: list[int]) -> None:
+        """The condensed sizes HPIPM computed must be the documented ones: a block keeps its first stage's
+        state, boxes and general rows, gets all its inputs and input boxes, and its later stages' state
+        boxes become general rows; the last condensed stage is stage N."""
+        want: dict[str, list[int]] = {n: [] for n in ("nx", "nu", "nbx", "nbu", "ng", "ns")}
+        first = 0
+        for size in [*block_size[: self.n2], 1]:
+            stages = range(first, first + size)
+            want["nx"].append(d.nx[first])
+            want["nbx"].append(d.nbx[first])
+            want["nu"].append(sum(d.nu[k] for k in stages))
+            want["nbu"].append(sum(d.nbu[k] for k in stages))
+            want["ng"].append(d.ng[first] + sum(d.ng[k] + d.nbx[k] for k in stages[1:]))
+            want["ns"].append(sum(d.ns[k] for k in stages))
+            first += size
+        for name, values in want.items():
+            if self.sizes[name] != values:
+                raise HpipmUnavailable(
+                    f"{self._lib.path}: condensed {name} {self.sizes[name]}, expected {values}"
+                )
+
+    def condense(self) -> None:
+        self._lib.d_part_cond_qp_cond(self._full_qp, self.qp, self.arg, self.ws)
+
+    def refresh_first_stage(self, buffers: dict[str, _StageBuffer]) -> None:
+        """The condensed QP for new stage-0 matrices and new vectors anywhere, the other stages' matrices
+        as last condensed: stage 0 is a block of its own, so its condensed matrices are its own (set
+        through HPIPM's setters), and the vectors are condensed again (``cond_rhs``)."""
+        lib = self._lib
+        for name in ("A", "B", "Q", "S", "R", "C", "D"):
+            buf = buffers[name]
+            block = buf.blocks[0]
+            if block.size == 0:
+                continue
+            # the per-field setters read A, B, S, C, D column-major
+            src = np.asfortranarray(block) if name in _COLMAJOR_MATRICES else block
+            getattr(lib, f"d_ocp_qp_set_{name}")(0, src.ctypes.data, self.qp)
+        lib.d_part_cond_qp_cond_rhs(self._full_qp, self.qp, self.arg, self.ws)
+
+    def expand(self) -> None:
+        self._lib.d_part_cond_qp_expand_sol(self._full_qp, self.sol, self._full_sol, self.arg, self.ws)
+
+    def gather(self, full: Sequence[np.ndarray]) -> None:
+        """The condensed iterate from a full-space one (ux, π, λ, t)."""
+        for cond, src, f in zip(self.vectors, self._maps, full, strict=True):
+            np.take(f, src, out=cond)
+
+    def learn_maps(self, full: Sequence[np.ndarray]) -> None:
+        """Find where :meth:`expand` copies each condensed entry, from a random iterate; check the map on a
+        second one. ``full``: the full solution's views (overwritten, left at 0)."""
+        rng = np.random.default_rng(2024)
+        for cond in self.vectors:
+            cond[:] = rng.uniform(1.0, 2.0, cond.size)
+        for f in full:
+            f[:] = np.nan
+        self.expand()
+        maps = []
+        for name, cond, f in zip(("ux", "pi", "lam", "t"), self.vectors, full, strict=True):
+            where = {float(v): i for i, v in enumerate(f)}
+            src = np.array([where.get(float(v), -1) for v in cond], dtype=np.intp)
+            if (src < 0).any() or np.unique(src).size != src.size:
+                raise HpipmUnavailable(
+                    f"{self._lib.path}: expand_sol does not copy each condensed {name} entry"
+                )
+            maps.append(src)
+        self._maps = tuple(maps)
+        for cond in self.vectors:
+            cond[:] = rng.standard_normal(cond.size)
+        want = [c.copy() for c in self.vectors]
+        self.expand()
+        self.gather(full)
+        if not all(np.array_equal(a, b) for a, b in zip(want, self.vectors, strict=True)):
+            raise HpipmUnavailable(
+                f"{self._lib.path}: the condensed iterate does not survive expand + gather"
+            )
+        for v in (*self.vectors, *full):
+            v[:] = 0.0
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Solver
 # ---------------------------------------------------------------------------------------------------------
@@ -452,6 +677,98 @@ def _ptr_array(addresses: Sequence[int]) -> ctypes.Array:
     return (ctypes.c_void_p * len(addresses))(*addresses)
 
 
+def _copy_runs(dst: np.ndarray, src: np.ndarray, size: int) -> list[tuple[int, int, int]] | None:
+    """``v[dst] = v[src]`` (all sources read before any write) as slice copies ``(dst, src, length)``,
+    applied in order: a few memmoves instead of a gather and a scatter. Checked against the fancy-index
+    copy on a random vector; None where they differ (a run would read what an earlier one wrote)."""
+    runs: list[tuple[int, int, int]] = []
+    order = np.argsort(dst, kind="stable")
+    for d, s_ in zip(dst[order].tolist(), src[order].tolist(), strict=True):
+        if runs and runs[-1][0] + runs[-1][2] == d and runs[-1][1] + runs[-1][2] == s_:
+            runs[-1] = (runs[-1][0], runs[-1][1], runs[-1][2] + 1)
+        else:
+            runs.append((d, s_, 1))
+    rng = np.random.default_rng(7)
+    want, got = rng.standard_normal(size), np.empty(size)
+    np.copyto(got, want)
+    want[dst] = want[src]
+    for d, s_, n in runs:
+        got[d : d + n] = got[s_ : s_ + n]
+    return runs if np.array_equal(want, got) else None
+
+
+_SolutionVectors = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _solution_vectors(
+    path: str,
+    sol: int,
+    mem: _Memory,
+    dim: int,
+    nu: Sequence[int],
+    nx: Sequence[int],
+    nb: Sequence[int],
+    ng: Sequence[int],
+    ns: Sequence[int],
+) -> _SolutionVectors:
+    """Flat views on a ``d_ocp_qp_sol``'s ux, pi, lam, t (stage after stage) and the stage offsets of ux,
+    pi and lam/t, after checking the layout they rely on; :class:`HpipmUnavailable` if it differs."""
+    N = len(nx) - 1
+    ux_sizes = [nu[k] + nx[k] + 2 * ns[k] for k in range(N + 1)]
+    pi_sizes = [nx[k + 1] for k in range(N)]
+    c_sizes = [2 * nb[k] + 2 * ng[k] + 2 * ns[k] for k in range(N + 1)]
+    ux_off = np.concatenate([[0], np.cumsum(ux_sizes)]).astype(int)
+    pi_off = np.concatenate([[0], np.cumsum(pi_sizes)]).astype(int)
+    lam_off = np.concatenate([[0], np.cumsum(c_sizes)]).astype(int)
+
+    fields = (ctypes.c_void_p * 5).from_address(sol)
+    dim_ptr, ux_arr, pi_arr, lam_arr, t_arr = (int(p or 0) for p in fields)
+    lo, hi = mem.address, mem.address + mem.nbytes
+
+    def fail(what: str) -> None:
+        raise HpipmUnavailable(f"unexpected d_ocp_qp_sol layout in {path}: {what}")
+
+    if dim_ptr != dim:
+        fail("its dim pointer is not ours")
+    expected_arrays = (ux_arr, ux_arr + (N + 1) * _DVEC_SIZE, ux_arr + (2 * N + 1) * _DVEC_SIZE,
+                       ux_arr + (3 * N + 2) * _DVEC_SIZE)  # fmt: skip
+    if (ux_arr, pi_arr, lam_arr, t_arr) != expected_arrays or not lo <= ux_arr < t_arr + (
+        N + 1
+    ) * _DVEC_SIZE <= hi:
+        fail("vector structs are not where the layout puts them")
+
+    ranges = []
+
+    def view(array: int, sizes: list[int], what: str) -> np.ndarray:
+        total = sum(sizes)
+        first_pa = ctypes.c_void_p.from_address(array + _DVEC_PA_OFFSET).value or 0
+        offset = 0
+        for k, size in enumerate(sizes):
+            base = array + k * _DVEC_SIZE
+            m = ctypes.c_int.from_address(base + _DVEC_M_OFFSET).value
+            pa = ctypes.c_void_p.from_address(base + _DVEC_PA_OFFSET).value or 0
+            if m != size:
+                fail(f"{what}[{k}] has size {m}, expected {size}")
+            if size and pa != first_pa + 8 * offset:
+                fail(f"{what}[{k}] is not contiguous with stage 0")
+            offset += size
+        if total == 0:
+            return np.zeros(0)
+        if not (lo <= first_pa and first_pa + 8 * total <= hi):
+            fail(f"{what} points outside the solution's memory")
+        ranges.append((first_pa, first_pa + 8 * total))
+        return np.ctypeslib.as_array((ctypes.c_double * total).from_address(first_pa))
+
+    ux = view(ux_arr, ux_sizes, "ux")
+    pi = view(pi_arr, pi_sizes, "pi")
+    lam = view(lam_arr, c_sizes, "lam")
+    t = view(t_arr, c_sizes, "t")
+    ranges.sort()
+    if any(a[1] > b[0] for a, b in zip(ranges, ranges[1:], strict=False)):
+        fail("solution vectors overlap")
+    return ux, pi, lam, t, ux_off, pi_off, lam_off
+
+
 class OcpQpSolver:
     """HPIPM's OCP-QP IPM for fixed dimensions, allocated once and refreshed per solve.
 
@@ -474,11 +791,18 @@ class OcpQpSolver:
         The floors of λ and t in a hot start (``None`` keeps HPIPM's).
     ric_alg:
         ``"square_root"`` (HPIPM's default, needs the Hessian positive definite) or ``"classic"``.
+    pred_corr, split_step:
+        HPIPM's Mehrotra predictor-corrector and its separate primal/dual step lengths (``None``: the
+        preset's).
     compute_residuals:
         Ask HPIPM for the exit residuals and equality multipliers π also in ``speed_abs``.
     refresh:
         ``"bulk"``: one ``set_all_rowmaj`` call per solve; ``"fields"``: HPIPM's per-field setters for the
         fields changed since the last solve.
+    condensing_block:
+        Partial condensing (HPIPM's ``d_part_cond_qp``): the IPM solves the QP condensed into
+        ``ceil(N / condensing_block)`` stages, the solution is expanded back; everything else (data,
+        getters, warm starts and their shift) stays on the full QP. ``None``: no condensing.
     self_check:
         Read back what the constructor pushed through HPIPM's getters (a few ms, once).
     """
@@ -499,8 +823,11 @@ class OcpQpSolver:
         t0_min: float | None = None,
         warm_start: WarmStart = True,
         ric_alg: Literal["square_root", "classic"] = "square_root",
+        pred_corr: bool | None = None,
+        split_step: bool | None = None,
         compute_residuals: bool = True,
         refresh: Refresh = "bulk",
+        condensing_block: int | None = None,
         self_check: bool = True,
     ) -> None:
         if mode not in _MODES:
@@ -549,19 +876,33 @@ class OcpQpSolver:
         self._sol = self._sol_str.address
         lib.d_ocp_qp_sol_create(self._dim, self._sol, self._sol_mem.address)
 
+        # The IPM runs on the QP itself or, with partial condensing, on its condensed QP.
+        ric = {"square_root": 1, "classic": 0}[ric_alg]
+        self._cond: _PartialCondensing | None = None
+        ipm_dim, self._ipm_qp, self._ipm_sol = self._dim, self._qp, self._sol
+        if condensing_block is not None:
+            self._cond = _PartialCondensing(lib, dims, self._dim, self._qp, self._sol, condensing_block, ric)
+            ipm_dim, self._ipm_qp, self._ipm_sol = self._cond.dim, self._cond.qp, self._cond.sol
+        self._condensed_stale = True  # the condensed QP does not hold the QP's current data
+        self._gather_valid = False  # the condensed iterate's map follows the index fields HPIPM holds
+        self._matrices_condensed = False  # stages ≥ 1 of the condensed QP hold the current matrices
+
         self._arg_str = _Memory(lib.d_ocp_qp_ipm_arg_strsize())
-        self._arg_mem = _Memory(lib.d_ocp_qp_ipm_arg_memsize(self._dim))
+        self._arg_mem = _Memory(lib.d_ocp_qp_ipm_arg_memsize(ipm_dim))
         self._arg = self._arg_str.address
-        lib.d_ocp_qp_ipm_arg_create(self._dim, self._arg, self._arg_mem.address)
+        lib.d_ocp_qp_ipm_arg_create(ipm_dim, self._arg, self._arg_mem.address)
         lib.d_ocp_qp_ipm_arg_set_default(_MODES[mode], self._arg)
         # Options that size the workspace (iter_max via stat_max, ric_alg; lq_fact comes with the mode)
         # must be final before ws_memsize; none of them is changed afterwards.
-        int_opts = {"iter_max": iter_max, "ric_alg": {"square_root": 1, "classic": 0}[ric_alg]}
+        int_opts = {"iter_max": iter_max, "ric_alg": ric}
         if self._compute_residuals:
             int_opts["comp_res_exit"] = 1  # HPIPM then also sets comp_dual_sol_eq
         # speed_abs leaves π uncomputed (stale) unless asked; π is part of this API, so always ask.
         int_opts["comp_dual_sol_eq"] = 1
         int_opts["warm_start"] = 0
+        for name, flag in (("pred_corr", pred_corr), ("split_step", split_step)):
+            if flag is not None:
+                int_opts[name] = int(flag)
         for name, value in int_opts.items():
             if value is not None:
                 getattr(lib, f"d_ocp_qp_ipm_arg_set_{name}")(ctypes.addressof(ctypes.c_int(value)), self._arg)
@@ -581,9 +922,9 @@ class OcpQpSolver:
         self._cap_int = ctypes.c_int(0)
 
         self._ws_str = _Memory(lib.d_ocp_qp_ipm_ws_strsize())
-        self._ws_mem = _Memory(lib.d_ocp_qp_ipm_ws_memsize(self._dim, self._arg))
+        self._ws_mem = _Memory(lib.d_ocp_qp_ipm_ws_memsize(ipm_dim, self._arg))
         self._ws = self._ws_str.address
-        lib.d_ocp_qp_ipm_ws_create(self._dim, self._arg, self._ws, self._ws_mem.address)
+        lib.d_ocp_qp_ipm_ws_create(ipm_dim, self._arg, self._ws, self._ws_mem.address)
 
         # scratch for scalar getters
         self._c_int = ctypes.c_int(0)
@@ -608,6 +949,7 @@ class OcpQpSolver:
         }
         self._dirty: set[str] = set()
         self._mask_dirty: set[str] = set()
+        self._equal_bounds = dict.fromkeys(_BOUND_PAIRS, True)  # per pair, as last pushed
         self._maps_valid = False
         self._guess_valid = False
         self._primal_start = False
@@ -708,6 +1050,7 @@ class OcpQpSolver:
                 i = k - buf.stages.start
                 self._store(field, buf.blocks[i], v, int(buf.offsets[i]))
         self._dirty.add(field)
+        self._matrices_condensed = False
         if field == "idxs":
             self._dirty.add("idxs_rev")
             self._update_idxs_rev(stages)
@@ -807,6 +1150,7 @@ class OcpQpSolver:
         lib = self._lib
         if not self._dirty.isdisjoint(_INDEX_FIELDS):
             self._maps_valid = False  # the shift must follow the structure of the QP being solved
+            self._gather_valid = False
         if self.refresh == "bulk":
             lib.d_ocp_qp_set_all_rowmaj(*self._bulk_addrs, self._qp)
         else:
@@ -831,8 +1175,17 @@ class OcpQpSolver:
             for i, k in enumerate(buf.stages):
                 if buf.shapes[i][0]:
                     setter(k, self._mask_addr[name][i], self._qp)
+        for pair in _BOUND_PAIRS:
+            if not self._dirty.isdisjoint(pair) or not self._mask_dirty.isdisjoint(pair):
+                self._equal_bounds[pair] = self._has_equal_bounds(*pair)
         self._dirty.clear()
         self._mask_dirty.clear()
+        self._condensed_stale = True
+
+    def _has_equal_bounds(self, lo: str, up: str) -> bool:
+        n = self._buf[lo].offsets[-1]
+        equal = self._buf[lo].flat[:n] == self._buf[up].flat[:n]
+        return bool(np.any(equal & (self._mask[lo][:n] * self._mask[up][:n] > 0)))
 
     # ------------------------------------------------------------------------------------------- solving
 
@@ -862,7 +1215,7 @@ class OcpQpSolver:
             self._warm_int.value = warm
             lib.d_ocp_qp_ipm_arg_set_warm_start(ctypes.addressof(self._warm_int), self._arg)
             self._arg_warm = warm
-        lib.d_ocp_qp_ipm_solve(self._qp, self._sol, self._arg, self._ws)
+        self._run_ipm(lib.d_ocp_qp_ipm_solve, warm > 0)
         t2 = time.perf_counter()
         if not self._maps_valid and self._warm_level:
             self._build_shift_maps()  # once, and again only when an index field changed
@@ -890,6 +1243,39 @@ class OcpQpSolver:
             raise HpipmSolveError(self.stats)
         return status
 
+    def _iterate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        return self._ux, self._pi, self._lam, self._t
+
+    def _run_ipm(self, fn: ctypes._CFuncPtr, from_iterate: bool) -> None:
+        """``fn`` (IPM solve or predict) on the QP, or on its condensed QP: condensed again if the data
+        changed, started from the stored full-space iterate mapped into it, the result expanded back."""
+        cond = self._cond
+        if cond is not None:
+            if self._condensed_stale:
+                if self._matrices_condensed:
+                    cond.refresh_first_stage(self._buf)
+                else:
+                    cond.condense()
+                    self._matrices_condensed = True
+                self._condensed_stale = False
+            if from_iterate:
+                if not self._gather_valid:
+                    # learnt on the structure (box and soft indices) HPIPM now holds, keeping the iterate
+                    saved = self.save_iterate()
+                    cond.learn_maps(self._iterate())
+                    for dst, src in zip(self._iterate(), saved, strict=True):
+                        np.copyto(dst, src)
+                    self._gather_valid = True
+                cond.gather(self._iterate())
+        fn(self._ipm_qp, self._ipm_sol, self._arg, self._ws)
+        if cond is not None:
+            cond.expand()
+
+    @property
+    def condensed_sizes(self) -> dict[str, list[int]] | None:
+        """With partial condensing, the condensed QP's per-stage sizes (read through HPIPM's getters)."""
+        return None if self._cond is None else {k: list(v) for k, v in self._cond.sizes.items()}
+
     @staticmethod
     def _default_iter_max(mode: str) -> int:
         # HPIPM's presets (d_ocp_qp_ipm_arg_set_default): speed_abs/speed 15, balance 30, robust 100
@@ -906,7 +1292,7 @@ class OcpQpSolver:
         if self._dirty or self._mask_dirty:
             self._push()
         t1 = time.perf_counter()
-        lib.d_ocp_qp_ipm_predict(self._qp, self._sol, self._arg, self._ws)
+        self._run_ipm(lib.d_ocp_qp_ipm_predict, True)
         t2 = time.perf_counter()
         res = [self._get_dbl(f"d_ocp_qp_ipm_get_max_res_{n}") for n in ("stat", "eq", "ineq", "comp")]
         prev = self.stats
@@ -1030,9 +1416,27 @@ class OcpQpSolver:
             raise ValueError(f"field {field}: stages {stages} are not consecutive stages of one shape")
         return view
 
-    def touch(self, *fields: str) -> None:
-        """Mark fields written through :meth:`data_view` so that the next solve pushes them."""
+    def touch(self, *fields: str, matrices_of_first_stage_only: bool = False) -> None:
+        """Mark fields written through :meth:`data_view` so that the next solve pushes them.
+
+        ``matrices_of_first_stage_only``: the caller changed matrices (A, B, Q, S, R, C, D) at stage 0 at
+        most since :meth:`condense_matrices` (vectors anywhere): with partial condensing the next solve
+        then only condenses the vectors again."""
         self._dirty.update(fields)
+        if not matrices_of_first_stage_only:
+            self._matrices_condensed = False
+
+    def condense_matrices(self) -> None:
+        """With partial condensing: push the data and condense the QP now (e.g. in an RTI's preparation),
+        so that a feedback that only changes stage 0's matrices and vectors (:meth:`touch` with
+        ``matrices_of_first_stage_only``) condenses only its vectors. Without condensing: nothing."""
+        if self._cond is None:
+            return
+        if self._dirty or self._mask_dirty:
+            self._push()
+        self._cond.condense()
+        self._condensed_stale = False
+        self._matrices_condensed = True
 
     def set_primal_start(self, x: np.ndarray, u: np.ndarray, first_x_stage: int = 0) -> None:
         """Start the next solve from this primal point (HPIPM ``warm_start=1``: t from it, λ = μ0/t, π = 0,
@@ -1072,12 +1476,14 @@ class OcpQpSolver:
         """
         if not self._guess_valid:
             return False
-        ux_dst, ux_src, pi_dst, pi_src, c_dst, c_src = self._shift_maps
-        # fancy indexing on the right makes a copy first, so overlapping stages are safe
-        self._ux[ux_dst] = self._ux[ux_src]
-        self._pi[pi_dst] = self._pi[pi_src]
-        self._lam[c_dst] = self._lam[c_src]
-        self._t[c_dst] = self._t[c_src]
+        maps = self._shift_maps
+        for i, (vec, runs) in enumerate(zip(self._iterate(), self._shift_runs, strict=True)):
+            if runs is None:
+                j = 2 * min(i, 2)  # lam and t share their map
+                vec[maps[j]] = vec[maps[j + 1]]  # the right side is a copy: overlapping stages are safe
+                continue
+            for dst, src, n in runs:
+                vec[dst : dst + n] = vec[src : src + n]
         self._collapse_equality_pairs()
         return True
 
@@ -1086,6 +1492,8 @@ class OcpQpSolver:
 
         Left as they are, the two huge multipliers of such a pair make the warm start worse than a cold one.
         """
+        if not any(self._equal_bounds.values()):
+            return  # no finite pair of equal bounds (the common case): nothing to collapse
         lo_pos, up_pos = self._pair_index
         lo_val = np.concatenate([self._buf[n].flat[: self._buf[n].offsets[-1]] for n in ("lbu", "lbx", "lg")])
         up_val = np.concatenate([self._buf[n].flat[: self._buf[n].offsets[-1]] for n in ("ubu", "ubx", "ug")])
@@ -1160,6 +1568,11 @@ class OcpQpSolver:
         self._shift_maps = tuple(
             np.asarray(a, dtype=np.intp) for a in (ux_dst, ux_src, pi_dst, pi_src, c_dst, c_src)
         )
+        maps = self._shift_maps
+        self._shift_runs = [
+            _copy_runs(maps[i], maps[i + 1], v.size)
+            for i, v in zip((0, 2, 4, 4), self._iterate(), strict=True)
+        ]
         self._maps_valid = True
 
     # ---------------------------------------------------------------------------- raw solution access
@@ -1168,58 +1581,9 @@ class OcpQpSolver:
         """Views on the solution's ux, pi, lam, t — after checking the layout they rely on."""
         d = self.dims
         N = d.N
-        ux_sizes = [d.nu[k] + d.nx[k] + 2 * d.ns[k] for k in range(N + 1)]
-        pi_sizes = [d.nx[k + 1] for k in range(N)]
-        c_sizes = [2 * d.nb[k] + 2 * d.ng[k] + 2 * d.ns[k] for k in range(N + 1)]
-        self._ux_off = np.concatenate([[0], np.cumsum(ux_sizes)]).astype(int)
-        self._pi_off = np.concatenate([[0], np.cumsum(pi_sizes)]).astype(int)
-        self._lam_off = np.concatenate([[0], np.cumsum(c_sizes)]).astype(int)
-
-        fields = (ctypes.c_void_p * 5).from_address(self._sol)
-        dim_ptr, ux_arr, pi_arr, lam_arr, t_arr = (int(p or 0) for p in fields)
-        lo, hi = self._sol_mem.address, self._sol_mem.address + self._sol_mem.nbytes
-
-        def fail(what: str) -> None:
-            raise HpipmUnavailable(f"unexpected d_ocp_qp_sol layout in {self._lib.path}: {what}")
-
-        if dim_ptr != self._dim:
-            fail("its dim pointer is not ours")
-        expected_arrays = (ux_arr, ux_arr + (N + 1) * _DVEC_SIZE, ux_arr + (2 * N + 1) * _DVEC_SIZE,
-                           ux_arr + (3 * N + 2) * _DVEC_SIZE)  # fmt: skip
-        if (ux_arr, pi_arr, lam_arr, t_arr) != expected_arrays or not lo <= ux_arr < t_arr + (
-            N + 1
-        ) * _DVEC_SIZE <= hi:
-            fail("vector structs are not where the layout puts them")
-
-        ranges = []
-
-        def view(array: int, sizes: list[int], what: str) -> np.ndarray:
-            total = sum(sizes)
-            first_pa = ctypes.c_void_p.from_address(array + _DVEC_PA_OFFSET).value or 0
-            offset = 0
-            for k, size in enumerate(sizes):
-                base = array + k * _DVEC_SIZE
-                m = ctypes.c_int.from_address(base + _DVEC_M_OFFSET).value
-                pa = ctypes.c_void_p.from_address(base + _DVEC_PA_OFFSET).value or 0
-                if m != size:
-                    fail(f"{what}[{k}] has size {m}, expected {size}")
-                if size and pa != first_pa + 8 * offset:
-                    fail(f"{what}[{k}] is not contiguous with stage 0")
-                offset += size
-            if total == 0:
-                return np.zeros(0)
-            if not (lo <= first_pa and first_pa + 8 * total <= hi):
-                fail(f"{what} points outside the solution's memory")
-            ranges.append((first_pa, first_pa + 8 * total))
-            return np.ctypeslib.as_array((ctypes.c_double * total).from_address(first_pa))
-
-        self._ux = view(ux_arr, ux_sizes, "ux")
-        self._pi = view(pi_arr, pi_sizes, "pi")
-        self._lam = view(lam_arr, c_sizes, "lam")
-        self._t = view(t_arr, c_sizes, "t")
-        ranges.sort()
-        if any(a[1] > b[0] for a, b in zip(ranges, ranges[1:], strict=False)):
-            fail("solution vectors overlap")
+        self._ux, self._pi, self._lam, self._t, self._ux_off, self._pi_off, self._lam_off = _solution_vectors(
+            self._lib.path, self._sol, self._sol_mem, self._dim, d.nu, d.nx, d.nb, d.ng, d.ns
+        )
         # position in lam/t of every lower/upper bound, in the order lbu, lbx, lg of all stages (each
         # field's flat buffer in turn), to compare against the bound buffers in one go
         lo_pos, up_pos = [], []

@@ -134,16 +134,31 @@ class RunResult:
     iters_p99: float
     failures: int
     max_u_err: float  # vs a tight-tolerance solve of the same QP (every 10th step)
+    condensing_block: int = 0  # HPIPM's partial condensing into blocks of this many stages (0: none)
 
 
 def run(
-    name: str, mode: str, warm: bool | str, refresh: str, steps: int, horizon: int, dt: float, seed: int = 0
+    name: str,
+    mode: str,
+    warm: bool | str,
+    refresh: str,
+    steps: int,
+    horizon: int,
+    dt: float,
+    seed: int = 0,
+    block: int = 0,
 ) -> RunResult:
     form, data = formulation(name, horizon, dt)
     d = form.dims
     N = d.N
     nx, nu = d.nx[1], d.nu[0]
-    solver = OcpQpSolver(d, mode=mode, warm_start=warm, refresh=refresh)  # type: ignore[arg-type]
+    solver = OcpQpSolver(
+        d,
+        mode=mode,  # type: ignore[arg-type]
+        warm_start=warm,
+        refresh=refresh,  # type: ignore[arg-type]
+        condensing_block=block or None,
+    )
     qw = np.diag([200.0, 200.0, 200.0, 5.0, 5.0, 5.0] + [0.01] * (nx - 6))
     rw = np.eye(nu) * (1.0 if nx == 6 else 1e-3)
     solver.set("Q", None, qw)
@@ -232,6 +247,7 @@ def run(
         iters_p99=float(np.percentile(iters[skip:], 99)),
         failures=failures,
         max_u_err=max(u_err) if u_err else float("nan"),
+        condensing_block=block,
     )
 
 
@@ -246,37 +262,41 @@ def main() -> None:
     parser.add_argument("--modes", default="speed_abs,speed,balance")
     parser.add_argument("--warm", default="False,full,primal")
     parser.add_argument("--refresh", default="bulk", help="bulk, fields or bulk,fields")
+    parser.add_argument("--condensing", default="0", help="partial-condensing block sizes, 0 = none: 0,2,4")
     parser.add_argument("--repeat", type=int, default=1, help="round-robin repeats; the fastest run is kept")
     parser.add_argument("--json", dest="json_path", default=None)
     args = parser.parse_args()
-    warm_opts = {"False": False, "True": True, "full": "full", "primal": "primal"}
+    warm_opts = {"False": False, "True": True, "full": "full", "primal": "primal", "hot": "hot"}
     configs = [
-        (name, mode, warm, refresh)
+        (name, mode, warm, refresh, block)
         for name in args.formulations.split(",")
         for mode in args.modes.split(",")
         for warm in args.warm.split(",")
         for refresh in args.refresh.split(",")
+        for block in (int(b) for b in args.condensing.split(","))
     ]
     header = (
-        f"{'form':6} {'mode':9} {'warm':6} {'refresh':7} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} "
+        f"{'form':6} {'mode':9} {'warm':6} {'refresh':7} {'cond':>4} "
+        f"{'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} "
         f"{'cpu50':>6} {'cpu99':>6} {'iters':>6} {'it p99':>6} {'push ms':>7} {'set ms':>7} {'fail':>4} "
         f"{'|du|':>8}"
     )
     print(f"N={args.horizon} dt={args.dt} steps={args.steps} repeat={args.repeat} ({platform.machine()})")
     # Round-robin repeats, keeping each configuration's fastest run: on a shared machine the slowdowns
     # come from the neighbours, so the best run is the closest to what the controller will see alone.
-    best: dict[tuple[str, str, str, str], RunResult] = {}
+    best: dict[tuple[str, str, str, str, int], RunResult] = {}
     for _ in range(args.repeat):
         for cfg in configs:
-            name, mode, warm, refresh = cfg
-            r = run(name, mode, warm_opts[warm], refresh, args.steps, args.horizon, args.dt)
+            name, mode, warm, refresh, block = cfg
+            r = run(name, mode, warm_opts[warm], refresh, args.steps, args.horizon, args.dt, block=block)
             if cfg not in best or r.qp_p50_ms < best[cfg].qp_p50_ms:
                 best[cfg] = r
     print(header)
     results = [best[cfg] for cfg in configs]
     for r in results:
         print(
-            f"{r.formulation:6} {r.mode:9} {r.warm:6} {r.refresh:7} {r.qp_p50_ms:7.2f} "
+            f"{r.formulation:6} {r.mode:9} {r.warm:6} {r.refresh:7} {r.condensing_block:4d} "
+            f"{r.qp_p50_ms:7.2f} "
             f"{r.qp_p99_ms:7.2f} {r.qp_max_ms:7.2f} {r.cpu_p50_ms:6.2f} {r.cpu_p99_ms:6.2f} "
             f"{r.iters_mean:6.1f} {r.iters_p99:6.0f} {r.refresh_p50_ms:7.3f} {r.set_p50_ms:7.3f} "
             f"{r.failures:4d} {r.max_u_err:8.1e}"

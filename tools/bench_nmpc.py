@@ -18,11 +18,20 @@ The garbage collector is off during the timed loops (for both methods), as in a 
 Timings on a shared machine are noisy: compare the methods within one run, look at p50 and CPU time.
 
     python tools/bench_nmpc.py [--quick] [--json out.json] [--case NAME ...] [--plant euler|rk4]
+
+``--variant LABEL=JSON`` (repeatable) instead compares RTI option sets *paired*: one controller per set,
+all on the plant the first one drives, each stepped once per period (order alternating), so that every
+set sees the same machine load; it reports each set's step (wall and CPU) and its CPU time relative to
+the first set's, step by step (median) and at p99. Costs need each set's own closed loop: run without
+``--variant`` (or pass the options with ``--condensing-block``) for those.
+
+    python tools/bench_nmpc.py --case dynamic-circle --variant base={} --variant cb3='{"condensing_block": 3}'
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import json
 import os
@@ -131,6 +140,48 @@ def fly(
     summary = summarize(ocp, result)
     retries = int(getattr(backend, "retries", 0))
     return Run(summary, wall, cpu, prep, qp, iters, success, retries=retries, setup_s=setup_s)
+
+
+def paired(cfg: RigConfig, case: PaperCase, variants: dict[str, dict], duration_s: float, plant: str) -> None:
+    """RTI option sets side by side on one plant (see the module docstring); prints one line per set."""
+    ocp = Ocp(cfg, case.spec)
+    goal = case.goal(cfg)
+    labels = list(variants)
+    backends = {k: make_backend("rti", ocp, **v) for k, v in variants.items()}
+    controllers = {k: NmpcController(ocp, b, goal) for k, b in backends.items()}
+    h = case.spec.step_s
+    steps = int(round(duration_s / h))
+    state, torque = hover_start(cfg)
+    wall, cpu = (np.zeros((len(labels), steps)) for _ in range(2))
+    iters = np.zeros((len(labels), steps), dtype=int)
+    gc.collect()
+    gc.disable()
+    try:
+        for k in range(steps):
+            cmds = {}
+            for i in range(len(labels))[:: 1 if k % 2 == 0 else -1]:
+                label = labels[i]
+                t0, c0 = time.perf_counter(), time.thread_time()
+                cmds[label] = controllers[label].step(k * h, state, torque)
+                wall[i, k], cpu[i, k] = time.perf_counter() - t0, time.thread_time() - c0
+                iters[i, k] = cmds[label].iterations
+                backends[label].prepare_next(
+                    controllers[label].stage_goals((k + 1) * h) if goal.preview else None
+                )
+            torque = cmds[labels[0]].torque_nm
+            state = plant_step(cfg, plant, state, torque, h)
+    finally:
+        gc.enable()
+    w, c, it = wall[:, 1:] * 1e3, cpu[:, 1:] * 1e3, iters[:, 1:]  # the start-up step apart
+    p99 = functools.partial(np.percentile, q=99)
+    for i, label in enumerate(labels):
+        cols = [
+            f"{np.median(w[i]):.2f} / {p99(w[i]):.2f} / {w[i].max():.2f}",
+            f"{np.median(c[i]):.2f} / {p99(c[i]):.2f}",
+            f"{np.median(c[i] / c[0]):.3f} / {p99(c[i]) / p99(c[0]):.3f}",
+            f"{np.median(it[i]):.0f} / {p99(it[i]):.0f} / {it[i].max()}",
+        ]
+        print(f"| {case.name} | {label} | " + " | ".join(cols) + " |")
 
 
 def violations(cfg: RigConfig, case: PaperCase, s: dict) -> list[str]:
@@ -250,6 +301,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="RTI advanced step: let the predictor take the held aerial goal's moves too (first order)",
     )
+    parser.add_argument(
+        "--condensing-block",
+        type=int,
+        default=None,
+        metavar="B",
+        help="RTI: HPIPM's partial condensing into blocks of B stages (default: the backend's; 0: none)",
+    )
+    parser.add_argument(
+        "--variant",
+        action="append",
+        metavar="LABEL=JSON",
+        help="RTI option set to compare paired with the others (repeatable; see the module docstring)",
+    )
     parser.add_argument("--rig", type=Path, default=None, help="rig TOML file (default: the paper's rig)")
 
 
@@ -259,6 +323,19 @@ def run(args: argparse.Namespace) -> int:
     names = args.case or list(cases)
     methods = args.method or list(METHODS)
     duration = args.duration or (QUICK_DURATION_S if args.quick else None)
+    if args.variant:
+        variants = {}
+        for item in args.variant:
+            label, _, options = item.partition("=")
+            variants[label] = json.loads(options or "{}")
+        first = next(iter(variants))
+        print(
+            "| case | RTI options | step p50 / p99 / max (ms) | step CPU p50 / p99 (ms) "
+            f"| CPU vs {first} p50 / p99 | iterations p50 / p99 / max |\n|---|---|---|---|---|---|"
+        )
+        for name in names:
+            paired(cfg, cases[name], variants, duration or cases[name].duration_s, args.plant)
+        return 0
     info = machine()
     results: dict[str, dict] = {}
     what = f"{', '.join(methods)} on {len(names)} case(s), {args.plant} plant"
@@ -269,9 +346,13 @@ def run(args: argparse.Namespace) -> int:
         results[name] = {}
         for method in methods:
             t0 = time.perf_counter()
-            options = None
-            if method == "rti" and args.advanced_step:
-                options = {"advanced_step": True, "predict_goal_changes": args.predict_goal_changes}
+            options: dict[str, object] | None = None
+            if method == "rti":
+                options = {}
+                if args.advanced_step:
+                    options.update(advanced_step=True, predict_goal_changes=args.predict_goal_changes)
+                if args.condensing_block is not None:
+                    options["condensing_block"] = args.condensing_block or None
             r = fly(cfg, case, method, dur, args.plant, split=not args.no_split, options=options)
             results[name][method] = report(cfg, case, r)
             print(f"  {name} {method}: {dur:g} s in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
@@ -302,6 +383,7 @@ def run(args: argparse.Namespace) -> int:
                 "split": not args.no_split,
                 "advanced_step": bool(args.advanced_step),
                 "predict_goal_changes": bool(args.predict_goal_changes),
+                "condensing_block": args.condensing_block,
                 "targets_p99_ms": TARGET_P99_MS,
             },
             "cases": results,
