@@ -70,30 +70,37 @@ def forward_kinematics(
         nan = np.full(3, np.nan)
         return FkResult(nan, np.full(len(meas), np.nan), math.inf, 0, False, False)
     lam = 1e-6
-    r = cable_lengths(w, x) - meas
+
+    def lengths_and_units(at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # One difference per evaluation: the lengths and the unit vectors (−∂L/∂x) together.
+        d = w - at
+        length = np.sqrt(np.einsum("ij,ij->i", d, d))
+        return length, d / length[:, None]
+
+    length, unit = lengths_and_units(x)
+    r = length - meas
     cost = float(r @ r)
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):  # noqa: B007 - the count is reported
-        jac = length_jacobian(w, x)
-        jtj = jac.T @ jac
-        g = jac.T @ r
-        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -g)
+        jtj = unit.T @ unit  # J = −unit, so JᵀJ = unitᵀunit and Jᵀr = −unitᵀr
+        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), unit.T @ r)
         x_new = x + step
-        r_new = cable_lengths(w, x_new) - meas
+        length_new, unit_new = lengths_and_units(x_new)
+        r_new = length_new - meas
         cost_new = float(r_new @ r_new)
         if cost_new <= cost:
-            x, r, cost = x_new, r_new, cost_new
+            x, r, cost, unit = x_new, r_new, cost_new, unit_new
             lam = max(lam * 0.1, 1e-12)
-            if np.linalg.norm(step) < step_tol_m:
+            if math.sqrt(float(step @ step)) < step_tol_m:
                 converged = True
                 break
         else:
             lam *= 10.0
             if lam > 1e8:
                 break
-    residual = meas - cable_lengths(w, x)
-    rms = float(np.sqrt(np.mean(residual**2)))
+    residual = -r
+    rms = math.sqrt(cost / len(meas))
     return FkResult(x, residual, rms, it, converged, converged and rms <= residual_bound_m)
 
 

@@ -215,6 +215,9 @@ class Estimator:
         self.cfg = cfg
         self.encoder = kin.EncoderMap.homed(cfg)  # the firmware's encoders read zero at home
         self.base_bound_m = residual_factor * kin.quantisation_residual_bound_m(cfg)
+        # The pose is known to a fraction of an encoder count: iterating below 1/1000 of one buys nothing
+        # (and costs ~0.1 ms an iteration inside the measurement-to-command latency).
+        self.step_tol_m = 1e-3 * cfg.cable_length_per_count_m
         self.bound_m = self.base_bound_m
         # Winches latch their encoders on SYNC within a firmware tick of each other: a moving payload's
         # lengths are then up to skew × cable speed apart, which is not an inconsistency.
@@ -239,7 +242,9 @@ class Estimator:
         lengths = self.encoder.lengths_m(self._counts)
         speed = float(np.max(np.abs(self.encoder.rates_mps(self._rates))))
         self.bound_m = self.base_bound_m + self.latch_skew_s * speed
-        fk = kin.forward_kinematics(w, lengths, self.position, residual_bound_m=self.bound_m)
+        fk = kin.forward_kinematics(
+            w, lengths, self.position, residual_bound_m=self.bound_m, step_tol_m=self.step_tol_m
+        )
         self.last_fk = fk
         if fk.converged and np.all(np.isfinite(fk.position_m)):
             self.position = fk.position_m
