@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import signal
 import sys
@@ -82,6 +83,10 @@ def run(args: argparse.Namespace) -> int:
     previous = _install_handlers(stop)
     try:
         rig.start()
+        # What exists now (the DBC, numpy, the plant) is never scanned again: a full collection over it
+        # took ~15 ms here, a stall of the rig's answers for more than a control period.
+        gc.collect()
+        gc.freeze()
         print(
             f"rig-sim: ready: {len(rig.nodes)} winches on {bus.channel_info}, {args.clock} clock, "
             f"{args.period * 1e3:g} ms period",
