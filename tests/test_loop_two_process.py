@@ -13,9 +13,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_rig_sim_two_process import NETNS_SETUP, _netns_unavailable
 
-from cdpr_hil.rig_sim.bus import network_interfaces
+from cdpr_hil.rig_sim.bus import NETNS_SETUP, netns_unavailable, network_interfaces
 
 DURATION_S = 10.0
 # A controller this shared 2-core machine can run at its rate with IPOPT: 50 Hz, a 0.2 s horizon.
@@ -63,7 +62,7 @@ def _check(work: Path) -> dict:
 
 @pytest.mark.slow
 def test_realtime_two_processes_over_udp_multicast_in_a_namespace(tmp_path: Path) -> None:
-    reason = _netns_unavailable()
+    reason = netns_unavailable()
     if reason:
         pytest.skip(reason)
     script = NETNS_SETUP + "\n" + _script(tmp_path, "udp_multicast", "239.74.163.2")

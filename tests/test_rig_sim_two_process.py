@@ -7,9 +7,7 @@ exists (this kernel has no SocketCAN, so there it skips).
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -23,24 +21,10 @@ from cdpr_hil import model
 from cdpr_hil.closed_loop import hover_start
 from cdpr_hil.config import RigConfig
 from cdpr_hil.kinematics import EncoderMap, cable_lengths
-from cdpr_hil.rig_sim.bus import network_interfaces
+from cdpr_hil.rig_sim.bus import NETNS_SETUP, netns_unavailable, network_interfaces
 from firmware_protocol import EmcyCode
 
 COMMANDER = Path(__file__).parent / "rig_sim_helpers" / "commander.py"
-NETNS_SETUP = "ip link set lo up && ip route add 239.0.0.0/8 dev lo"
-
-
-def _netns_unavailable() -> str | None:
-    if importlib.util.find_spec("msgpack") is None:
-        return "python-can's udp_multicast needs msgpack (python-can[multicast]), which is not installed"
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "needs unshare and ip (util-linux, iproute2) for a private network namespace"
-    probe = subprocess.run(
-        ["unshare", "-n", "sh", "-c", NETNS_SETUP], capture_output=True, text=True, timeout=30
-    )
-    if probe.returncode != 0:
-        return f"cannot make a private network namespace here: {probe.stderr.strip() or probe.returncode}"
-    return None
 
 
 def _check_scenario(cfg: RigConfig, work: Path) -> None:
@@ -75,7 +59,7 @@ def _check_scenario(cfg: RigConfig, work: Path) -> None:
 
 
 def test_two_processes_over_udp_multicast_in_a_network_namespace(cfg: RigConfig, tmp_path: Path) -> None:
-    reason = _netns_unavailable()
+    reason = netns_unavailable()
     if reason:
         pytest.skip(reason)
     commander = (

@@ -18,7 +18,6 @@ import argparse
 import json
 import platform
 import shlex
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -28,9 +27,8 @@ from pathlib import Path
 from cdpr_hil.app import RunOptions, fly
 from cdpr_hil.config import RigConfig
 from cdpr_hil.paper import paper_cases
-from cdpr_hil.rig_sim.bus import network_interfaces
+from cdpr_hil.rig_sim.bus import NETNS_SETUP, netns_unavailable, network_interfaces
 
-NETNS_SETUP = "ip link set lo up && ip route add 239.0.0.0/8 dev lo"
 MULTICAST_CHANNEL = "239.74.163.9"
 # The CLI's scenario and variant for each paper case.
 CLI_CASES = {
@@ -47,10 +45,8 @@ def process_bus() -> tuple[str, str, bool] | None:
     """(interface, channel, in a namespace) for a rig in another process, or None where none works."""
     if "vcan0" in network_interfaces():
         return "socketcan", "vcan0", False
-    if shutil.which("unshare") and shutil.which("ip"):
-        probe = subprocess.run(["unshare", "-n", "sh", "-c", NETNS_SETUP], capture_output=True, timeout=30)
-        if probe.returncode == 0:
-            return "udp_multicast", MULTICAST_CHANNEL, True
+    if netns_unavailable() is None:
+        return "udp_multicast", MULTICAST_CHANNEL, True
     return None
 
 

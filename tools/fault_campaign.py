@@ -42,7 +42,6 @@ import os
 import platform
 import re
 import shlex
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -74,6 +73,7 @@ from cdpr_hil.rig_sim import (
     StuckEncoder,
     VirtualRig,
 )
+from cdpr_hil.rig_sim.bus import NETNS_SETUP, netns_unavailable
 from cdpr_hil.telemetry import open_sink
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -1231,24 +1231,8 @@ def reconnect_after_bus_off(cfg: RigConfig, case: Case) -> dict:
 # the controller killed: two processes, realtime, in a private network namespace
 # ---------------------------------------------------------------------------------------------------------
 
-NETNS_SETUP = "ip link set lo up && ip route add 239.0.0.0/8 dev lo"
 KILL_STEP_S = 0.02
 KILL_CTL = "--solver ipopt --variant no-jerk --horizon 10 --step 0.02 --clock realtime --external-rig"
-
-
-def netns_unavailable() -> str | None:
-    """Why a private network namespace for udp_multicast cannot be had here (None: it can)."""
-    import importlib.util
-
-    if importlib.util.find_spec("msgpack") is None:
-        return "python-can's udp_multicast needs msgpack, which is not installed"
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "needs unshare and ip (util-linux, iproute2) for a private network namespace"
-    probe = subprocess.run(["unshare", "-n", "sh", "-c", NETNS_SETUP], capture_output=True, text=True,
-                           timeout=30)  # fmt: skip
-    if probe.returncode != 0:
-        return f"cannot make a private network namespace here: {probe.stderr.strip() or probe.returncode}"
-    return None
 
 
 # Listens on the bus and returns once the controller has armed the winches and sent them N cycles of torque

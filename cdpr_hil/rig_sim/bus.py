@@ -9,7 +9,9 @@ caller passes ``allow_lan=True`` knowingly.
 from __future__ import annotations
 
 import importlib.util
+import shutil
 import socket
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +22,24 @@ DEFAULT_CHANNELS = {"virtual": "cdpr-hil", "udp_multicast": "239.74.163.2", "soc
 
 class BusOpenError(RuntimeError):
     """A bus that cannot be opened; the message names the interface, the channel and the reason."""
+
+
+# What a private network namespace (``unshare -n``) needs before udp_multicast works inside it.
+NETNS_SETUP = "ip link set lo up && ip route add 239.0.0.0/8 dev lo"
+
+
+def netns_unavailable() -> str | None:
+    """Why udp_multicast in a private network namespace cannot be had here (None: it can)."""
+    if importlib.util.find_spec("msgpack") is None:
+        return "python-can's udp_multicast needs msgpack (python-can[multicast]), which is not installed"
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return "needs unshare and ip (util-linux, iproute2) for a private network namespace"
+    probe = subprocess.run(
+        ["unshare", "-n", "sh", "-c", NETNS_SETUP], capture_output=True, text=True, timeout=30
+    )
+    if probe.returncode != 0:
+        return f"cannot make a private network namespace here: {probe.stderr.strip() or probe.returncode}"
+    return None
 
 
 def network_interfaces() -> list[str]:
