@@ -463,15 +463,15 @@ class HilLoop:
             self.cycles += 1
             self._wait_for_cycle()
             state, _ = self._read_estimate()
-            if all(s == fp.DriveState.ARMED for s in self.winches.states().values()):
-                self._write(self.torque, state)
-                break
+            armed = all(s == fp.DriveState.ARMED for s in self.winches.states().values())
             waited += 1
-            if waited % resend_cycles == 0:
+            if not armed and waited % resend_cycles == 0:
                 # A winch whose heartbeat still says DISARMED lost the ARM (or it was rejected): ARM again.
                 # An armed winch ignores it; ARM cannot arm a winch in FAULT or ESTOP.
                 self.winches.nmt(fp.NmtCode.ARM)
             self._write(self.torque, state)
+            if armed:
+                break
             if self._t() > deadline:
                 not_armed = {n: (s.name if s else "silent") for n, s in self.winches.states().items()}
                 raise LoopFault(

@@ -41,7 +41,8 @@ class LogHistogram:
         i = 0 if v <= 0.0 else math.floor((math.log(v) - self._log_lo) / self._log_step) + 1
         self.counts[min(max(i, 0), self._bins - 1)] += 1
         self.count += 1
-        self.max = v if not self.max >= v else self.max
+        if not self.max >= v:  # also while max is NaN (nothing counted yet)
+            self.max = v
 
     def percentile(self, q: float) -> float:
         """The ``q``-th percentile (0 < q ≤ 100) in the samples' unit; NaN when empty."""

@@ -10,6 +10,7 @@ is wrong and how to fix it, and turns into a failure (XPASS) the day it is fixed
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -256,16 +257,23 @@ def test_a_winch_that_leaves_armed_at_a_hover_is_named(cfg: RigConfig) -> None:
     assert s["faults"][0]["t_s"] <= (at + 12) * H  # within a heartbeat
 
 
-def test_the_stop_path_confirms_every_winch_disarmed(cfg: RigConfig) -> None:
-    """The run's first DISARM is lost on the wire: the loop resends it until every heartbeat confirms."""
-    dropped = []
+def _drop_first_nmt(command: fp.NmtCode) -> tuple[Callable[[can.Message], bool], list[can.Message]]:
+    """A ``drop`` for fly_case that loses the controller's first NMT ``command`` on the wire, and the list
+    it was dropped into."""
+    dropped: list[can.Message] = []
 
     def drop(msg: can.Message) -> bool:
-        if msg.arbitration_id == fc.NMT_ID and fp.decode(msg).command == fp.NmtCode.DISARM and not dropped:
+        if msg.arbitration_id == fc.NMT_ID and fp.decode(msg).command == command and not dropped:
             dropped.append(msg)
             return True
         return False
 
+    return drop, dropped
+
+
+def test_the_stop_path_confirms_every_winch_disarmed(cfg: RigConfig) -> None:
+    """The run's first DISARM is lost on the wire: the loop resends it until every heartbeat confirms."""
+    drop, dropped = _drop_first_nmt(fp.NmtCode.DISARM)
     run = fc.fly_case(cfg, fc.FAST, FigureEight(), 0.2, drop=drop, settle_cycles=0)
     assert len(dropped) == 1
     assert {n: v["state"] for n, v in run.rig_summary["nodes"].items()} == dict.fromkeys("1234", "DISARMED")
@@ -275,14 +283,7 @@ def test_the_stop_path_confirms_every_winch_disarmed(cfg: RigConfig) -> None:
 def test_a_lost_arm_is_sent_again_until_every_winch_confirms(cfg: RigConfig) -> None:
     """The run's first ARM is lost on the wire: the heartbeats still say DISARMED, the loop sends ARM
     again and flies (it used to end in arm_refused: the campaign's 5 % frame-loss row)."""
-    dropped = []
-
-    def drop(msg: can.Message) -> bool:
-        if msg.arbitration_id == fc.NMT_ID and fp.decode(msg).command == fp.NmtCode.ARM and not dropped:
-            dropped.append(msg)
-            return True
-        return False
-
+    drop, dropped = _drop_first_nmt(fp.NmtCode.ARM)
     run = fc.fly_case(cfg, fc.FAST, FigureEight(), 0.3, drop=drop, settle_cycles=0)
     assert len(dropped) == 1
     assert run.summary["faults"] == [], run.summary["faults"]
