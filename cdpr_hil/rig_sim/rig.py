@@ -238,12 +238,9 @@ class VirtualRig:
 
     def _arrival_ns(self, frame: can.Message) -> int:
         """Realtime: the rig time a frame reached the bus (its receive timestamp), not when this thread got
-        to it, so a busy machine delays the rig's answers but not the physics of its commands; on the
-        firmware's tick grid, as a drive takes in frames at its control tick (the four torque commands
-        of a cycle then move the world once, not four times)."""
+        to it, so a busy machine delays the rig's answers but not the physics of its commands."""
         wall = self._wall_ns()
         arrived = int((frame.timestamp - self._wall_start) * 1e9) if frame.timestamp else wall
-        arrived -= arrived % self._tick_ns
         return min(max(arrived, self._now_ns), wall)
 
     def _run(self) -> None:
