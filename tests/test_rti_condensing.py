@@ -6,6 +6,7 @@ its own expand. Nothing here is timed (tools/bench_nmpc.py, tools/bench_hpipm.py
 from __future__ import annotations
 
 import ctypes
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +20,15 @@ from cdpr_hil.ocp import Ocp, OcpSpec
 from cdpr_hil.rti import RtiBackend
 
 TIGHT = {"tol_stat": 1e-10, "tol_eq": 1e-10, "tol_ineq": 1e-10, "tol_comp": 1e-10, "iter_max": 100}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def solver_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("cdpr-hil-cache")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("CDPR_HIL_CACHE", str(path))
+    yield path
+    mp.undo()
 
 
 def converged_problem(cfg: RigConfig, spec: OcpSpec) -> tuple[Ocp, np.ndarray, np.ndarray, Plan]:
