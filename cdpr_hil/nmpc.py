@@ -33,12 +33,21 @@ class Plan:
     states: np.ndarray
     inputs: np.ndarray
     duals: dict[str, np.ndarray] = field(default_factory=dict)
+    _successor: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    def successor(self, ocp: Ocp) -> np.ndarray:
+        """The state after s^N under the last input repeated: the shifted plan's last state. Computed once
+        (a CasADi call, ~50 µs), so a backend can compute it after the command was sent (see
+        :meth:`cdpr_hil.rti.RtiBackend.prepare_next`) rather than in the next step; the plan's last state
+        and input must not change afterwards."""
+        if self._successor is None:
+            self._successor = np.asarray(ocp.dynamics(self.states[-1], self.inputs[-1])).ravel()
+        return self._successor
 
     def shifted(self, ocp: Ocp, s0: np.ndarray) -> Plan:
         """The warm start for the next step: drop stage 0, repeat the last input, start at ``s0``."""
         inputs = np.vstack([self.inputs[1:], self.inputs[-1:]])
-        last = np.asarray(ocp.dynamics(self.states[-1], self.inputs[-1])).ravel()
-        states = np.vstack([s0[None, :], self.states[2:], last[None, :]])
+        states = np.vstack([s0[None, :], self.states[2:], self.successor(ocp)[None, :]])
         duals = {k: _shift_stages(v) for k, v in self.duals.items()}
         return Plan(states, inputs, duals)
 

@@ -38,10 +38,20 @@ the real-time iterations start from the converged plan IPOPT would give; a cold 
 otherwise spends tens of steps converging, each 20-40 IPM iterations (and a third of them failing on
 dynamic-circle). That step is the slow one (30-300 ms, as IPOPT's first solve is).
 
-**Real-time budget.** A hot-started QP stops after ``rt_iter_max`` (10) IPM iterations if its iterate is
-feasible (the IPM's iterates are interior, so only the equality and inequality residuals can be off) and
-the next step goes on from it; else the IPM goes on. Measured: p99 iterations 21 → 10 on
-dynamic-point-to-point, closed-loop cost unchanged; at most +3.5·10⁻⁴ on any paper case.
+**Real-time budget.** A hot-started QP stops after ``rt_iter_max`` IPM iterations and its iterate is the
+plan, whatever its residuals: the next step's hot start goes on from it, so the iterations the QP still
+needed are spread over the following steps (the real-time iteration's idea: one Newton-type iteration a
+step, here a few IPM iterations of one). Only the input applied now must be right: it is projected onto
+stage 0's rate, torque and jerk rows (as the advanced step's predictor is); if it cannot be, the IPM goes
+on to ``iter_max``. Without a budget the p99 step was 10-17 IPM iterations on every paper case, p50 1-3.
+The budgets (:data:`RT_ITER_MAX`) come from a sweep on the paper's cases (5 s, model plant), closed-loop
+cost vs IPOPT's (the issue's bound is 0.5 %): analytic-jerk 4 / 5 / 6 / 10 → +1.3·10⁻³ / +5.0·10⁻⁴ /
++1.9·10⁻⁴ / +1.1·10⁻⁴; linear-jerk 4 / 6 → +3.3·10⁻⁴ / +2·10⁻⁸; no-jerk 4 / 6 → +1.3·10⁻³ / +4.4·10⁻⁵;
+jerk-bounds 6 / 8 / 10 → +1.7·10⁻² / +7.5·10⁻³ / +9.7·10⁻⁴ (its bound is active without a jerk cost to
+smooth it); dynamic 2 / 3 → +6·10⁻⁶ / +4.8·10⁻⁶ on the circle and +1.2·10⁻³ / +5.8·10⁻⁴ point-to-point.
+With ``rt_feas_tol`` set the iterate is used only if its equality and inequality residuals are below it
+(the IPM's iterates are interior, so only those can be off), else the IPM goes on: the earlier default
+(10 iterations, 10⁻⁴), at most +3.5·10⁻⁴ but still p99 10-17 iterations.
 
 **Split RTI.** Everything but stage 0 and the goal depends only on the guess, so :meth:`prepare` (the
 *preparation*: linearise stages 1..N−1, fill HPIPM's buffers) can run right after a command was sent, for
@@ -99,6 +109,18 @@ from cdpr_hil.ocp import Ocp
 SCALED_PENALTY = 10.0
 # The cost is scaled so that its largest weight is this (gradients O(10) instead of O(10³)).
 SCALED_COST_WEIGHT = 10.0
+
+# IPM iterations of a hot-started QP per step, by controller (see "Real-time budget" above): the smallest
+# that keeps the closed-loop cost within 0.1 % of IPOPT's on the paper's case.
+RT_ITER_MAX = {"analytic-jerk": 6, "linear-jerk": 6, "no-jerk": 6, "jerk-bounds": 10, "dynamic": 3}
+
+
+def real_time_budget(variant: str) -> int:
+    """The IPM iterations a hot-started QP of ``variant`` gets per step (:data:`RT_ITER_MAX`)."""
+    try:
+        return RT_ITER_MAX[variant]
+    except KeyError:
+        raise ValueError(f"no real-time budget for variant {variant!r}: pass rt_iter_max") from None
 
 
 @dataclass(frozen=True)
@@ -261,10 +283,12 @@ class RtiBackend:
     satisfies before any iteration, so it is refused), ``iter_max``, the IPM tolerances (in scaled units,
     see :class:`QpScaling`), ``warm_start`` (``hot``, ``primal`` or ``cold``), the start-up SQP
     (``init_sqp_iterations`` QPs at most, until the inputs move less than ``init_sqp_tol``, N·m/s), and the
-    real-time budget of a hot-started QP: after ``rt_iter_max`` IPM iterations its iterate is used if its
-    equality and inequality residuals are below ``rt_feas_tol`` (scaled units), else the IPM goes on to
-    ``iter_max`` (``None``: no budget). ``advanced_step`` and ``predict_goal_changes``: see the module
-    docstring (they act only when the caller runs :meth:`prepare_next` after each command).
+    real-time budget of a hot-started QP: after ``rt_iter_max`` IPM iterations (``"auto"``: the
+    controller's entry in :data:`RT_ITER_MAX`; ``None``: no budget) its iterate is used, its applied input
+    projected onto stage 0's constraints, or, with ``rt_feas_tol`` (scaled units) set, only if its
+    equality and inequality residuals are below it; else the IPM goes on to ``iter_max``.
+    ``advanced_step`` and ``predict_goal_changes``: see the module docstring (they act only when the
+    caller runs :meth:`prepare_next` after each command).
     ``condensing_block``: the QP's partial condensing into blocks of that many stages (see the module
     docstring; ``None``, the default: the IPM on the full-space QP). ``qp_options``: further
     :class:`~cdpr_hil.hpipm.OcpQpSolver` keywords (``ric_alg``, ``pred_corr``, ``split_step``,
@@ -282,8 +306,8 @@ class RtiBackend:
         warm_start: str = "hot",
         init_sqp_iterations: int = 20,
         init_sqp_tol: float = 1e-4,
-        rt_iter_max: int | None = 10,
-        rt_feas_tol: float = 1e-4,
+        rt_iter_max: int | str | None = "auto",
+        rt_feas_tol: float | None = None,
         advanced_step: bool = False,
         predict_goal_changes: bool = False,
         tol_stat: float = 1e-4,
@@ -306,11 +330,15 @@ class RtiBackend:
         self._warm = warm_start
         self._init_sqp, self._init_sqp_tol = max(1, int(init_sqp_iterations)), float(init_sqp_tol)
         self._tols = {"tol_stat": tol_stat, "tol_eq": tol_eq, "tol_ineq": tol_ineq, "tol_comp": tol_comp}
+        if rt_iter_max == "auto":
+            rt_iter_max = real_time_budget(ocp.spec.variant)
+        elif isinstance(rt_iter_max, str):
+            raise ValueError(f"rt_iter_max must be an int, 'auto' or None, got {rt_iter_max!r}")
         self._rt_iter_max = None if rt_iter_max is None else int(rt_iter_max)
         self._iter_max = int(iter_max)
         self._advanced = bool(advanced_step)
         self._predict_goals = bool(predict_goal_changes)
-        self._rt_feas_tol = float(rt_feas_tol)
+        self._rt_feas_tol = None if rt_feas_tol is None else float(rt_feas_tol)
         self._condensing = condensing_block is not None
 
         soft_x = np.flatnonzero(ocp.x_soft)
@@ -446,8 +474,10 @@ class RtiBackend:
         np.copyto(self._u_mid[:-1], plan.inputs[2:n])
         np.copyto(self._u_mid[-1], plan.inputs[n - 1])
         self._stages()
-        if self._condensing:  # the shifted guess's last state, as Plan.shifted computes it
-            self._prepare_terminal(np.asarray(self.ocp.dynamics(plan.states[-1], plan.inputs[-1])).ravel())
+        # The shifted guess's last state (Plan.shifted's), computed now rather than in the next step.
+        s_n = plan.successor(self.ocp)
+        if self._condensing:
+            self._prepare_terminal(s_n)
         self._prepared = True
         self._ahead = None
         if self._advanced and self._last_goals is not None:
@@ -666,12 +696,21 @@ class RtiBackend:
         assert stats is not None
         converged = self._converged(status, stats)
         early = False
+        plan = None
         if capped and not converged and status == 1 and np.isfinite(stats.res_stat):
-            # Stopped at rt_iter_max. The IPM's iterate is interior (t > 0), so with small equality and
-            # inequality residuals it is a feasible, if suboptimal, plan: use it, and the next hot start
-            # goes on from it. Otherwise go on from it now, up to iter_max in all.
-            early = stats.res_eq <= self._rt_feas_tol and stats.res_ineq <= self._rt_feas_tol
+            # Stopped at rt_iter_max. With a feasibility gate: the IPM's iterate is interior (t > 0), so
+            # with small equality and inequality residuals it is a feasible, if suboptimal, plan. With
+            # none (the fixed budget): the iterate whatever its residuals, its applied input made to meet
+            # stage 0's constraints. Either way the next hot start goes on from it; otherwise the IPM goes
+            # on now, up to iter_max in all.
+            tol = self._rt_feas_tol
+            if tol is None:
+                plan = self._plan(s0)
+                early = self._first_stage_feasible(plan)
+            else:
+                early = stats.res_eq <= tol and stats.res_ineq <= tol
             if not early:
+                plan = None
                 first = stats
                 qp.accept_iterate()
                 status = qp.solve(iter_max=max(1, self._iter_max - first.iterations))
@@ -682,7 +721,8 @@ class RtiBackend:
                 )
                 converged = self._converged(status, stats)
         self.early += early
-        plan = self._plan(s0)
+        if plan is None:
+            plan = self._plan(s0)
         finite = bool(np.all(np.isfinite(plan.states)) and np.all(np.isfinite(plan.inputs)))
         success = (converged or early) and finite
         if success and status != 0:

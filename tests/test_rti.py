@@ -176,7 +176,11 @@ def test_split_preparation_changes_nothing(cfg: RigConfig) -> None:
         torques.append(cmd.torque_nm)
         state = plant_step(cfg, "euler", state, cmd.torque_nm, spec.step_s)
         torque = cmd.torque_nm
-    np.testing.assert_array_equal(np.array(torques), plain.torque_nm)
+    # Not bit for bit: in full test runs (only) the two backends differ by 10⁻¹⁵ at the first step,
+    # before any split preparation (the arithmetic depends on more than the inputs; buffer alignment in
+    # the BLAS kernels is the likely cause), and a QP stopped at its real-time budget carries that on at
+    # ~10⁻⁸ N·m.
+    np.testing.assert_allclose(np.array(torques), plain.torque_nm, rtol=0, atol=1e-6)
     assert all(prepared[1:])
 
 
@@ -200,10 +204,11 @@ def test_advanced_step_matches_ipopt_and_keeps_the_jerk_bound(
 
 def test_advanced_step_is_exact_when_the_plant_is_the_model(cfg: RigConfig) -> None:
     """Euler plant and previewed goals: the predicted state and goals are the measured ones, so the
-    predictor changes nothing but the IPM's last tolerance-sized step: the commands are the plain RTI's."""
+    predictor changes nothing but the IPM's last tolerance-sized step: the commands are the plain RTI's
+    (each QP solved to its tolerance: no real-time budget, which would stop the two at different points)."""
     spec = OcpSpec.dynamic("circle", horizon=60)
-    plain, _, _ = fly_split(cfg, spec, Circle(), 0.1)
-    ahead, backend, _ = fly_split(cfg, spec, Circle(), 0.1, advanced_step=True)
+    plain, _, _ = fly_split(cfg, spec, Circle(), 0.1, rt_iter_max=None)
+    ahead, backend, _ = fly_split(cfg, spec, Circle(), 0.1, advanced_step=True, rt_iter_max=None)
     assert backend.predicted == len(plain) - 1
     np.testing.assert_allclose(ahead, plain, atol=1e-4)  # N·m, of 10
 
@@ -233,12 +238,13 @@ def test_hot_start_after_success_cold_start_after_failure(cfg: RigConfig) -> Non
     assert backend.starts == 0  # never a start-up SQP after a failure
 
 
-def test_a_capped_real_time_qp_keeps_the_quality(cfg: RigConfig) -> None:
-    """One IPM iteration per hot start: a feasible iterate is used, an infeasible one solved on."""
+def test_a_gated_real_time_qp_keeps_the_quality(cfg: RigConfig) -> None:
+    """One IPM iteration per hot start, with a feasibility gate: a feasible iterate is used, an
+    infeasible one solved on."""
     spec = OcpSpec.aerial("no-jerk", horizon=50)
     ref = simulate(cfg, spec, FigureEight(), 0.2, solver="ipopt")
     ocp = Ocp(cfg, spec)
-    backend = RtiBackend(ocp, rt_iter_max=1)
+    backend = RtiBackend(ocp, rt_iter_max=1, rt_feas_tol=1e-4)
     controller = NmpcController(ocp, backend, FigureEight())
     state, torque = hover_start(cfg)
     torques = []
@@ -250,6 +256,43 @@ def test_a_capped_real_time_qp_keeps_the_quality(cfg: RigConfig) -> None:
         torque = cmd.torque_nm
     assert backend.early > 0 and backend.retries == 0
     np.testing.assert_allclose(np.array(torques), ref.torque_nm, atol=0.05 * cfg.limits.torque_max_nm)
+
+
+def test_the_real_time_budget_bounds_the_iterations_and_keeps_the_first_input_feasible(
+    cfg: RigConfig,
+) -> None:
+    """A budget small enough to bite (2 IPM iterations a hot start): no step goes over it, the iterate
+    stopped there is used, its applied input still inside the jerk bound, and the closed loop stays
+    within the issue's 0.5 % of IPOPT's cost."""
+    spec = OcpSpec.aerial("analytic-jerk")
+    ref = reference(cfg, spec, FigureEight(), 0.3).summary  # type: ignore[attr-defined]
+    ocp = Ocp(cfg, spec)
+    backend = RtiBackend(ocp, rt_iter_max=2)
+    controller = NmpcController(ocp, backend, FigureEight())
+    state, torque = hover_start(cfg)
+    iterations = []
+    for k in range(30):
+        cmd = controller.step(k * spec.step_s, state, torque)
+        assert cmd.success
+        if backend.last_start == "shift":
+            iterations.append(cmd.iterations)
+        state = plant_step(cfg, "euler", state, cmd.torque_nm, spec.step_s)
+        torque = cmd.torque_nm
+    assert len(iterations) == 29 and max(iterations) <= 2
+    assert backend.early > 0 and backend.retries == 0
+    _, _, s = fly_split(cfg, spec, FigureEight(), 0.3, rt_iter_max=2)
+    assert s["solver_failures"] == 0
+    assert s["closed_loop_cost"] == pytest.approx(ref["closed_loop_cost"], rel=5e-3)
+    assert s["max_abs_jerk_mps3"] <= cfg.limits.jerk_max_mps3 * (1 + TOL)
+
+
+def test_the_default_budget_is_the_controllers_and_an_unknown_one_is_refused(cfg: RigConfig) -> None:
+    from cdpr_hil.rti import RT_ITER_MAX, real_time_budget
+
+    assert set(RT_ITER_MAX) == {"analytic-jerk", "linear-jerk", "jerk-bounds", "no-jerk", "dynamic"}
+    assert real_time_budget("jerk-bounds") > real_time_budget("analytic-jerk")
+    with pytest.raises(ValueError, match="rt_iter_max"):
+        RtiBackend(Ocp(cfg, OcpSpec.aerial("no-jerk", horizon=10)), rt_iter_max="fast")
 
 
 def test_speed_abs_is_refused(cfg: RigConfig) -> None:
