@@ -33,7 +33,16 @@ def cable_rates(winches_m: np.ndarray, position_m: np.ndarray, velocity_mps: np.
 
 def velocity_from_rates(winches_m: np.ndarray, position_m: np.ndarray, rates_mps: np.ndarray) -> np.ndarray:
     """Least-squares payload velocity from measured cable rates (pseudo-inverse of ∂L/∂x)."""
-    return np.linalg.pinv(length_jacobian(winches_m, position_m)) @ np.asarray(rates_mps, dtype=float)
+    w = np.asarray(winches_m, dtype=float)
+    rates = np.asarray(rates_mps, dtype=float)
+    _, units = _cables(w.tolist(), np.asarray(position_m, dtype=float).tolist())
+    # ∂L/∂x = −U: the normal equations UᵀU v = −Uᵀ L̇; SVD only where they are singular (the payload in
+    # the winches' plane), where the pseudo-inverse's minimum-norm answer is the one wanted.
+    a, b = _normal_equations(units, (-rates).tolist())
+    v = _solve_spd3(a, b, 0.0)
+    if v is None:
+        return np.linalg.pinv(length_jacobian(w, position_m)) @ rates
+    return np.array(v)
 
 
 @dataclass(frozen=True)
@@ -50,6 +59,68 @@ class FkResult:
         return self.converged and self.consistent
 
 
+# The forward problem is n cables × 3 unknowns, solved every control cycle inside the measurement-to-
+# command latency: in plain floats one Gauss–Newton iteration costs ~2 µs, in numpy ~35 µs of per-call
+# overhead. Hence the scalar helpers below (any number of cables, 3 unknowns).
+
+
+def _cables(winches: list[list[float]], at: list[float]) -> tuple[list[float], list[tuple[float, ...]]]:
+    """Lengths and unit vectors (payload → winch, = −∂L/∂x) at ``at``; NaN where a winch is at ``at``."""
+    x, y, z = at
+    lengths, units = [], []
+    for wx, wy, wz in winches:
+        dx, dy, dz = wx - x, wy - y, wz - z
+        n = math.sqrt(dx * dx + dy * dy + dz * dz) or math.nan
+        lengths.append(n)
+        units.append((dx / n, dy / n, dz / n))
+    return lengths, units
+
+
+def _normal_equations(
+    units: list[tuple[float, ...]], rhs: list[float]
+) -> tuple[tuple[float, ...], tuple[float, float, float]]:
+    """UᵀU (upper triangle: a11 a12 a13 a22 a23 a33) and Uᵀ·rhs."""
+    a11 = a12 = a13 = a22 = a23 = a33 = b1 = b2 = b3 = 0.0
+    for (ux, uy, uz), r in zip(units, rhs, strict=True):
+        a11 += ux * ux
+        a12 += ux * uy
+        a13 += ux * uz
+        a22 += uy * uy
+        a23 += uy * uz
+        a33 += uz * uz
+        b1 += ux * r
+        b2 += uy * r
+        b3 += uz * r
+    return (a11, a12, a13, a22, a23, a33), (b1, b2, b3)
+
+
+def _solve_spd3(
+    a: tuple[float, ...], b: tuple[float, float, float], damping: float
+) -> tuple[float, float, float] | None:
+    """(A + damping·(diag A + 10⁻¹²)) x = b for symmetric positive-definite A by its adjugate; None if
+    (numerically) singular."""
+    a11, a12, a13, a22, a23, a33 = a
+    if damping:
+        a11 += damping * (a11 + 1e-12)
+        a22 += damping * (a22 + 1e-12)
+        a33 += damping * (a33 + 1e-12)
+    c11 = a22 * a33 - a23 * a23
+    c12 = a13 * a23 - a12 * a33
+    c13 = a12 * a23 - a13 * a22
+    det = a11 * c11 + a12 * c12 + a13 * c13
+    if not det > 1e-12 * max(a11, a22, a33) ** 3:  # also catches NaN
+        return None
+    c22 = a11 * a33 - a13 * a13
+    c23 = a12 * a13 - a11 * a23
+    c33 = a11 * a22 - a12 * a12
+    b1, b2, b3 = b
+    return (
+        (c11 * b1 + c12 * b2 + c13 * b3) / det,
+        (c12 * b1 + c22 * b2 + c23 * b3) / det,
+        (c13 * b1 + c23 * b2 + c33 * b3) / det,
+    )
+
+
 def forward_kinematics(
     winches_m: np.ndarray,
     lengths_m: np.ndarray,
@@ -63,45 +134,42 @@ def forward_kinematics(
     From a warm start one or two Gauss–Newton steps converge; the damping only matters after a jump.
     ``residual_bound_m`` is the RMS length residual above which the measurement is declared inconsistent.
     """
-    w = np.asarray(winches_m, dtype=float)
     meas = np.asarray(lengths_m, dtype=float)
-    x = np.asarray(initial_m, dtype=float).copy()
-    if not (np.all(np.isfinite(meas)) and np.all(np.isfinite(x))):
+    x0 = np.asarray(initial_m, dtype=float)
+    if not (np.all(np.isfinite(meas)) and np.all(np.isfinite(x0))):
         nan = np.full(3, np.nan)
         return FkResult(nan, np.full(len(meas), np.nan), math.inf, 0, False, False)
+    w = np.asarray(winches_m, dtype=float).tolist()
+    measured = meas.tolist()
+    x = x0.tolist()
     lam = 1e-6
 
-    def lengths_and_units(at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        # One difference per evaluation: the lengths and the unit vectors (−∂L/∂x) together.
-        d = w - at
-        length = np.sqrt(np.einsum("ij,ij->i", d, d))
-        return length, d / length[:, None]
+    def residuals(at: list[float]) -> tuple[list[float], list[tuple[float, ...]], float]:
+        length, unit = _cables(w, at)
+        r = [li - mi for li, mi in zip(length, measured, strict=True)]
+        return r, unit, sum(ri * ri for ri in r)
 
-    length, unit = lengths_and_units(x)
-    r = length - meas
-    cost = float(r @ r)
+    r, unit, cost = residuals(x)
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):  # noqa: B007 - the count is reported
-        jtj = unit.T @ unit  # J = −unit, so JᵀJ = unitᵀunit and Jᵀr = −unitᵀr
-        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), unit.T @ r)
-        x_new = x + step
-        length_new, unit_new = lengths_and_units(x_new)
-        r_new = length_new - meas
-        cost_new = float(r_new @ r_new)
-        if cost_new <= cost:
-            x, r, cost, unit = x_new, r_new, cost_new, unit_new
-            lam = max(lam * 0.1, 1e-12)
-            if math.sqrt(float(step @ step)) < step_tol_m:
-                converged = True
-                break
-        else:
-            lam *= 10.0
-            if lam > 1e8:
-                break
-    residual = -r
+        # J = −U, so JᵀJ = UᵀU and the Gauss–Newton step −(JᵀJ)⁻¹Jᵀr = (UᵀU)⁻¹Uᵀr
+        step = _solve_spd3(*_normal_equations(unit, r), lam)
+        if step is not None:
+            x_new = [xi + si for xi, si in zip(x, step, strict=True)]
+            r_new, unit_new, cost_new = residuals(x_new)
+            if cost_new <= cost:
+                x, r, cost, unit = x_new, r_new, cost_new, unit_new
+                lam = max(lam * 0.1, 1e-12)
+                if math.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) < step_tol_m:
+                    converged = True
+                    break
+                continue
+        lam *= 10.0
+        if lam > 1e8:
+            break
     rms = math.sqrt(cost / len(meas))
-    return FkResult(x, residual, rms, it, converged, converged and rms <= residual_bound_m)
+    return FkResult(np.array(x), -np.array(r), rms, it, converged, converged and rms <= residual_bound_m)
 
 
 def quantisation_residual_bound_m(cfg: RigConfig, noise_m: float = 0.0, factor: float = 4.0) -> float:

@@ -58,6 +58,21 @@ def test_fk_recovers_from_a_far_initial_guess(cfg: RigConfig) -> None:
     np.testing.assert_allclose(fk.position_m, x, atol=1e-9)
 
 
+def test_velocity_is_the_pseudo_inverses_also_in_the_winches_plane(cfg: RigConfig, poses, rng) -> None:
+    """The normal equations off the winches' plane, the SVD on it (where ∂L/∂x loses its vertical rank)."""
+    w = cfg.rig.winches_array
+    for x in [*poses[:5], np.array([0.1, -0.2, float(w[0, 2])])]:
+        rates = rng.normal(size=4)
+        pinv = np.linalg.pinv(kin.length_jacobian(w, x)) @ rates
+        np.testing.assert_allclose(kin.velocity_from_rates(w, x, rates), pinv, rtol=1e-9, atol=1e-12)
+
+
+def test_fk_a_payload_at_a_winch_is_not_ok(cfg: RigConfig) -> None:
+    w = cfg.rig.winches_array
+    fk = kin.forward_kinematics(w, kin.cable_lengths(w, w[0]), w[0].copy(), 1e-3)
+    assert not fk.ok
+
+
 def test_encoder_map_homing_offset(cfg: RigConfig) -> None:
     enc = kin.EncoderMap.homed(cfg, counts_at_home=np.array([10, 20, 30, 40]))
     np.testing.assert_allclose(enc.lengths_m(np.array([10, 20, 30, 40])), enc.home_lengths_m)
