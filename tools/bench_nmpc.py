@@ -22,8 +22,8 @@ Timings on a shared machine are noisy: compare the methods within one run, look 
 ``--variant LABEL=JSON`` (repeatable) instead compares RTI option sets *paired*: one controller per set,
 all on the plant the first one drives, each stepped once per period (order alternating), so that every
 set sees the same machine load; it reports each set's step (wall and CPU) and its CPU time relative to
-the first set's, step by step (median) and at p99. Costs need each set's own closed loop: run without
-``--variant`` (or pass the options with ``--condensing-block``) for those.
+the first set's, step by step (median) and at p99, and ``--json`` writes the same figures. Costs need each
+set's own closed loop: run without ``--variant`` (or pass the options with ``--condensing-block``) for those.
 
     python tools/bench_nmpc.py --case dynamic-circle --variant base={} --variant cb3='{"condensing_block": 3}'
 """
@@ -142,8 +142,9 @@ def fly(
     return Run(summary, wall, cpu, prep, qp, iters, success, retries=retries, setup_s=setup_s)
 
 
-def paired(cfg: RigConfig, case: PaperCase, variants: dict[str, dict], duration_s: float, plant: str) -> None:
-    """RTI option sets side by side on one plant (see the module docstring); prints one line per set."""
+def paired(cfg: RigConfig, case: PaperCase, variants: dict[str, dict], duration_s: float, plant: str) -> dict:
+    """RTI option sets side by side on one plant (see the module docstring); prints one line per set and
+    returns the same figures by label."""
     ocp = Ocp(cfg, case.spec)
     goal = case.goal(cfg)
     labels = list(variants)
@@ -174,14 +175,23 @@ def paired(cfg: RigConfig, case: PaperCase, variants: dict[str, dict], duration_
         gc.enable()
     w, c, it = wall[:, 1:] * 1e3, cpu[:, 1:] * 1e3, iters[:, 1:]  # the start-up step apart
     p99 = functools.partial(np.percentile, q=99)
+    out = {}
     for i, label in enumerate(labels):
+        out[label] = r = {
+            "options": variants[label],
+            "step_ms": _ms(w[i] / 1e3),
+            "step_cpu_ms": _ms(c[i] / 1e3),
+            "cpu_vs_first": {"p50": float(np.median(c[i] / c[0])), "p99": float(p99(c[i]) / p99(c[0]))},
+            "iterations": {"p50": float(np.median(it[i])), "p99": float(p99(it[i])), "max": int(it[i].max())},
+        }
         cols = [
-            f"{np.median(w[i]):.2f} / {p99(w[i]):.2f} / {w[i].max():.2f}",
-            f"{np.median(c[i]):.2f} / {p99(c[i]):.2f}",
-            f"{np.median(c[i] / c[0]):.3f} / {p99(c[i]) / p99(c[0]):.3f}",
+            f"{r['step_ms']['p50']:.2f} / {r['step_ms']['p99']:.2f} / {r['step_ms']['max']:.2f}",
+            f"{r['step_cpu_ms']['p50']:.2f} / {r['step_cpu_ms']['p99']:.2f}",
+            f"{r['cpu_vs_first']['p50']:.3f} / {r['cpu_vs_first']['p99']:.3f}",
             f"{np.median(it[i]):.0f} / {p99(it[i]):.0f} / {it[i].max()}",
         ]
         print(f"| {case.name} | {label} | " + " | ".join(cols) + " |")
+    return out
 
 
 def violations(cfg: RigConfig, case: PaperCase, s: dict) -> list[str]:
@@ -333,8 +343,15 @@ def run(args: argparse.Namespace) -> int:
             "| case | RTI options | step p50 / p99 / max (ms) | step CPU p50 / p99 (ms) "
             f"| CPU vs {first} p50 / p99 | iterations p50 / p99 / max |\n|---|---|---|---|---|---|"
         )
-        for name in names:
-            paired(cfg, cases[name], variants, duration or cases[name].duration_s, args.plant)
+        info = machine()
+        paired_results = {
+            name: paired(cfg, cases[name], variants, duration or cases[name].duration_s, args.plant)
+            for name in names
+        }
+        info["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+        if args.json:
+            config = {"duration_s": duration, "plant": args.plant, "paired": True}
+            _write_json(args.json, {"machine": info, "config": config, "cases": paired_results})
         return 0
     info = machine()
     results: dict[str, dict] = {}
@@ -374,7 +391,6 @@ def run(args: argparse.Namespace) -> int:
         f"load average {info['loadavg_start'][0]:.2f} → {info['loadavg_end'][0]:.2f} on {info['cpus']} CPUs"
     )
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
         payload = {
             "machine": info,
             "config": {
@@ -388,9 +404,14 @@ def run(args: argparse.Namespace) -> int:
             },
             "cases": results,
         }
-        args.json.write_text(json.dumps(payload, indent=2) + "\n")
-        print(f"wrote {args.json}")
+        _write_json(args.json, payload)
     return 0
+
+
+def _write_json(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2) + "\n")
+    print(f"wrote {path}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,35 @@
+"""tools/bench_nmpc.py runs and writes what it prints (a few steps; nothing here is timed)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
+
+
+@pytest.fixture(scope="module")
+def bench_nmpc():
+    spec = importlib.util.spec_from_file_location("bench_nmpc", TOOLS / "bench_nmpc.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["bench_nmpc"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_paired_mode_writes_its_table_as_json(bench_nmpc, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "paired.json"
+    args = ["--case", "aerial-no-jerk", "--duration", "0.1", "--json", str(out)]
+    args += ["--variant", "budget={}", "--variant", 'two={"rt_iter_max": 2}']
+    assert bench_nmpc.main(args) == 0
+    doc = json.loads(out.read_text())
+    rows = doc["cases"]["aerial-no-jerk"]
+    assert list(rows) == ["budget", "two"] and rows["two"]["options"] == {"rt_iter_max": 2}
+    assert rows["budget"]["cpu_vs_first"] == {"p50": 1.0, "p99": 1.0}
+    assert rows["two"]["iterations"]["max"] <= 2  # its budget, after the start-up step
+    printed = capsys.readouterr().out
+    assert f"{rows['two']['step_ms']['p50']:.2f}" in printed  # the table shows what the file holds
