@@ -422,6 +422,17 @@ class RtiBackend:
         self._terminal.bind([self._s_n], [view("Q", last), self._q0_n])
         self._goal_grad_t = np.ascontiguousarray(fns.goal_grad.T)
         self._goal_grad_n = fns.goal_grad_n
+        # For the applied input's projection (_first_stage_feasible): the hard torque boxes, and stage 0's
+        # B (at s⁰), which moves s¹ with the input exactly because at a given state the dynamics are
+        # affine in it (T⁺ = T + h u, and the acceleration is linear in the torques).
+        self._torque_lb, self._torque_ub = np.full(nu, -np.inf), np.full(nu, np.inf)
+        hard_t = ~ocp.x_soft & (ocp.x_box_idx >= 6) & (ocp.x_box_idx < 6 + nu)
+        for i, lb, ub in zip(ocp.x_box_idx[hard_t], ocp.x_lb[hard_t], ocp.x_ub[hard_t], strict=True):
+            self._torque_lb[i - 6], self._torque_ub[i - 6] = lb, ub
+        s_sym, u_sym = ca.SX.sym("s", nx), ca.SX.sym("u", nu)
+        if ca.depends_on(ca.jacobian(ocp.dynamics(s_sym, u_sym), u_sym), u_sym):
+            raise ValueError("the RTI backend needs dynamics affine in the input (torque rate)")
+        self._b0 = view("B", range(1))[0]
 
         self._prepared = False  # stages 1..N−1 hold the linearisation at (_s_mid, _u_mid)
         self._hot = False  # the stored QP iterate is the last success's
@@ -623,22 +634,19 @@ class RtiBackend:
 
     def _first_stage_feasible(self, plan: Plan, rel_tol: float = 1e-7) -> bool:
         """Make the applied input satisfy its constraints (the rate box, the torque box it leads to, the
-        jerk rows at s⁰): the predictor keeps the active set, so a nearly active row may end up a hair
-        outside. The input is projected onto them (a few alternating projections in 4 dimensions); False
-        if that does not get it inside, to ``rel_tol`` of each bound."""
-        ocp = self.ocp
+        jerk rows at s⁰): the predictor keeps the active set, and an IPM stopped at its budget has not
+        settled it, so a row may end up outside. The input is projected onto them (a few alternating
+        projections in 4 dimensions); False if that does not get it inside, to ``rel_tol`` of each bound.
+        This runs inside the step, on the steps that use their whole budget: no CasADi calls here."""
         if not (np.all(np.isfinite(plan.inputs)) and np.all(np.isfinite(plan.states))):
             return False
-        h = ocp.step_s
+        ocp = self.ocp
         t_prev = plan.states[0][6 : 6 + ocp.nu]
-        hard_t = ~ocp.x_soft & (ocp.x_box_idx >= 6) & (ocp.x_box_idx < 6 + ocp.nu)
-        lo, hi = ocp.u_lb.copy(), ocp.u_ub.copy()
-        for i, lb, ub in zip(ocp.x_box_idx[hard_t], ocp.x_lb[hard_t], ocp.x_ub[hard_t], strict=True):
-            j = int(i) - 6  # T = T⁻ + h u
-            lo[j], hi[j] = max(lo[j], (lb - t_prev[j]) / h), min(hi[j], (ub - t_prev[j]) / h)
+        lo = np.maximum(ocp.u_lb, (self._torque_lb - t_prev) / ocp.step_s)  # T = T⁻ + h u
+        hi = np.minimum(ocp.u_ub, (self._torque_ub - t_prev) / ocp.step_s)
         u = np.clip(plan.inputs[0], lo, hi)
         tol_u = rel_tol * np.maximum(np.abs(ocp.u_ub), 1.0)
-        if self.ocp.n_path:
+        if ocp.n_path:
             qp = self.qp
             d = qp.data_view("D", range(1))[0]
             lg, ug = qp.data_view("lg", range(1))[0], qp.data_view("ug", range(1))[0]
@@ -656,9 +664,11 @@ class RtiBackend:
                 return False
         if np.any(u < lo - tol_u) or np.any(u > hi + tol_u):
             return False
-        if not np.array_equal(u, plan.inputs[0]):
+        du = u - plan.inputs[0]
+        if np.any(du):
             plan.inputs[0] = u
-            plan.states[1] = np.asarray(self.ocp.dynamics(plan.states[0], u)).ravel()
+            # At s⁰ the dynamics are affine in u (checked at construction): stage 0's B is exact.
+            plan.states[1] += self.scaling.state * (self._b0 @ du)
         return True
 
     def _converged(self, status: int, stats: SolveStats) -> bool:

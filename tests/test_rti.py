@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdpr_hil import build, codegen
+from cdpr_hil import build, codegen, model
 from cdpr_hil.closed_loop import hover_start, plant_step, simulate
 from cdpr_hil.config import RigConfig
 from cdpr_hil.goals import Circle, FigureEight
@@ -284,6 +284,25 @@ def test_the_real_time_budget_bounds_the_iterations_and_keeps_the_first_input_fe
     assert s["solver_failures"] == 0
     assert s["closed_loop_cost"] == pytest.approx(ref["closed_loop_cost"], rel=5e-3)
     assert s["max_abs_jerk_mps3"] <= cfg.limits.jerk_max_mps3 * (1 + TOL)
+
+
+def test_the_applied_input_is_projected_into_stage_0s_rows_and_its_next_state_follows(cfg: RigConfig) -> None:
+    """What a budget-stopped iterate's input goes through: outside the rate box and the jerk rows, it is
+    brought inside, and the plan's next state moves with it exactly as the model's (no model call)."""
+    spec = OcpSpec.aerial("analytic-jerk", horizon=30)
+    ocp = Ocp(cfg, spec)
+    backend = RtiBackend(ocp)
+    state, torque = hover_start(cfg)
+    plan = NmpcController(ocp, backend, FigureEight()).step(0.0, state, torque).plan
+    plan.inputs[0] = 3.0 * ocp.u_ub  # far outside the rate box (and its torques over the jerk bound)
+    plan.states[1] = np.asarray(ocp.dynamics(plan.states[0], plan.inputs[0])).ravel()
+    assert backend._first_stage_feasible(plan)
+    u = plan.inputs[0]
+    assert np.all(u <= ocp.u_ub * (1 + 1e-7)) and not np.allclose(u, 3.0 * ocp.u_ub)
+    s1 = np.asarray(ocp.dynamics(plan.states[0], u)).ravel()
+    np.testing.assert_allclose(plan.states[1], s1, rtol=0, atol=1e-12)
+    jerk = model.jerk(cfg, plan.states[0][:3], plan.states[0][3:6], plan.states[0][6:10], u)
+    assert np.max(np.abs(jerk)) <= cfg.limits.jerk_max_mps3 * (1 + TOL)
 
 
 def test_the_default_budget_is_the_controllers_and_an_unknown_one_is_refused(cfg: RigConfig) -> None:
