@@ -44,11 +44,13 @@ needed are spread over the following steps (the real-time iteration's idea: one 
 step, here a few IPM iterations of one). Only the input applied now must be right: it is projected onto
 stage 0's rate, torque and jerk rows (as the advanced step's predictor is); if it cannot be, the IPM goes
 on to ``iter_max``. Without a budget the p99 step was 10-17 IPM iterations on every paper case, p50 1-3.
-The budgets (:data:`RT_ITER_MAX`) come from a sweep on the paper's cases (5 s, model plant), closed-loop
-cost vs IPOPT's (the issue's bound is 0.5 %): analytic-jerk 4 / 5 / 6 / 10 → +1.3·10⁻³ / +5.0·10⁻⁴ /
-+1.9·10⁻⁴ / +1.1·10⁻⁴; linear-jerk 4 / 6 → +3.3·10⁻⁴ / +2·10⁻⁸; no-jerk 4 / 6 → +1.3·10⁻³ / +4.4·10⁻⁵;
-jerk-bounds 6 / 8 / 10 → +1.7·10⁻² / +7.5·10⁻³ / +9.7·10⁻⁴ (its bound is active without a jerk cost to
-smooth it); dynamic 2 / 3 → +6·10⁻⁶ / +4.8·10⁻⁶ on the circle and +1.2·10⁻³ / +5.8·10⁻⁴ point-to-point.
+The budgets (:data:`RT_ITER_MAX`) are the smallest of a sweep on the paper's cases (5 s, model plant)
+that keep the closed-loop cost within 0.1 % of IPOPT's (the issue's bound is 0.5 %); cost vs IPOPT by
+budget: analytic-jerk 4 / 5 / 6 / 10 → +1.3·10⁻³ / +5.0·10⁻⁴ / +1.9·10⁻⁴ / +1.1·10⁻⁴; linear-jerk 2 / 3
+/ 4 / 6 → +6.6·10⁻³ / +7.2·10⁻⁴ / +3.3·10⁻⁴ / +2·10⁻⁸; no-jerk 4 / 5 / 6 → +1.3·10⁻³ / +3.3·10⁻⁴ /
++4.4·10⁻⁵; jerk-bounds 6 / 8 / 9 / 10 → +1.7·10⁻² / +7.5·10⁻³ / −1.6·10⁻⁴ / +9.7·10⁻⁴ (its bound is active
+without a jerk cost to smooth it; not monotone); dynamic 2 / 3 → +6·10⁻⁶ / +4.8·10⁻⁶ on the circle and
++1.2·10⁻³ / +5.8·10⁻⁴ point-to-point.
 With ``rt_feas_tol`` set the iterate is used only if its equality and inequality residuals are below it
 (the IPM's iterates are interior, so only those can be off), else the IPM goes on: the earlier default
 (10 iterations, 10⁻⁴), at most +3.5·10⁻⁴ but still p99 10-17 iterations.
@@ -111,8 +113,8 @@ SCALED_PENALTY = 10.0
 SCALED_COST_WEIGHT = 10.0
 
 # IPM iterations of a hot-started QP per step, by controller (see "Real-time budget" above): the smallest
-# that keeps the closed-loop cost within 0.1 % of IPOPT's on the paper's case.
-RT_ITER_MAX = {"analytic-jerk": 6, "linear-jerk": 6, "no-jerk": 6, "jerk-bounds": 10, "dynamic": 3}
+# swept that keeps the closed-loop cost within 0.1 % of IPOPT's on the paper's case.
+RT_ITER_MAX = {"analytic-jerk": 5, "linear-jerk": 3, "no-jerk": 5, "jerk-bounds": 9, "dynamic": 3}
 
 
 def real_time_budget(variant: str) -> int:
