@@ -158,12 +158,17 @@ def forward_kinematics(
         if step is not None:
             x_new = [xi + si for xi, si in zip(x, step, strict=True)]
             r_new, unit_new, cost_new = residuals(x_new)
-            if cost_new <= cost:
+            accepted = cost_new <= cost
+            if accepted:
                 x, r, cost, unit = x_new, r_new, cost_new, unit_new
+            # Lightly damped, the step is the Gauss–Newton step: below the tolerance the pose is at the
+            # minimum, whether or not the cost went down (with inconsistent lengths its change there is
+            # rounding, and rejecting it would only raise the damping until the iteration gives up).
+            if lam <= 1.0 and math.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) < step_tol_m:
+                converged = True
+                break
+            if accepted:
                 lam = max(lam * 0.1, 1e-12)
-                if math.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) < step_tol_m:
-                    converged = True
-                    break
                 continue
         lam *= 10.0
         if lam > 1e8:
