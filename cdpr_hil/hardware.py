@@ -31,6 +31,12 @@ class Feedback:
     velocity_counts_per_s: dict[int, float] = field(default_factory=dict)
     missing: tuple[int, ...] = ()
     last_frame_s: float = float("nan")  # monotonic time the last feedback frame arrived
+    sync_sent_s: float = float("nan")  # monotonic time the SYNC went out
+
+    @property
+    def answer_s(self) -> float:
+        """SYNC out → the last feedback frame in: how long the winches (and the bus) took; NaN if none."""
+        return self.last_frame_s - self.sync_sent_s
 
 
 @dataclass
@@ -184,9 +190,10 @@ class CanWinches:
         count = self._sync_count
         self._sync_count = (count + 1) % fp.SYNC_COUNT_MODULUS
         self._send(fp.Sync(count=count))
+        sent = time.monotonic()
         self._last_sync_sent = count % fp.FEEDBACK_SYNC_COUNT_MODULUS
-        fb = Feedback(sync_count=count)
-        deadline = time.monotonic() + timeout_s
+        fb = Feedback(sync_count=count, sync_sent_s=sent)
+        deadline = sent + timeout_s
         while len(fb.position_counts) < len(self.nodes):
             remaining = deadline - time.monotonic()
             if remaining <= 0:

@@ -118,6 +118,7 @@ class RunStats:
         self.solve = LogHistogram()
         self.jitter = LogHistogram()
         self.latency = LogHistogram()
+        self.answer = LogHistogram()
         self._last_start_s: float | None = None
 
     def add(
@@ -131,6 +132,7 @@ class RunStats:
         fallback: bool,
         latency_s: float,
         start_s: float,
+        answer_s: float = math.nan,
     ) -> None:
         if self.steps > 0:
             err = (state[:3] - goal)[self.tracked]
@@ -143,6 +145,7 @@ class RunStats:
         self.fallbacks += int(fallback)
         self.solve.add(solve_s)
         self.latency.add(latency_s)
+        self.answer.add(answer_s)
         if self._last_start_s is not None:
             self.jitter.add(abs(start_s - self._last_start_s - self.step_s))
         self._last_start_s = start_s
@@ -519,7 +522,16 @@ class HilLoop:
             jerk = model.jerk(self.cfg, state[:3], state[3:], cmd.torque_nm, cmd.torque_rate_nmps)
             goal = self.controller.goal.position(t_s)
             self.stats.add(
-                state, goal, cmd.torque_rate_nmps, jerk, cmd.solve_s, cmd.success, fallback, latency, t_cycle
+                state,
+                goal,
+                cmd.torque_rate_nmps,
+                jerk,
+                cmd.solve_s,
+                cmd.success,
+                fallback,
+                latency,
+                t_cycle,
+                fb.answer_s,
             )
             self.sink.log_cycle(
                 CycleRecord(
@@ -658,6 +670,7 @@ class HilLoop:
             "deadline_misses": self.deadline_misses,
             "cycle_jitter_ms": st.jitter.summary_ms(),
             "feedback_latency_ms": st.latency.summary_ms(),
+            "rig_answer_ms": st.answer.summary_ms(),
             "frames": {
                 "sent": self.winches.frames["sent"],
                 "received": self.winches.frames["received"],

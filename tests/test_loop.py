@@ -57,6 +57,10 @@ def test_figure_eight_over_the_bus_tracks_like_the_in_process_loop(cfg: RigConfi
     assert_bus_torques_within_limits(cfg, log, spec.step_s)
     assert [t["to"] for t in s["transitions"]] == ["HOMING", "ARMED", "RUNNING", "STOPPING", "IDLE"]
     assert s["rig"]["watchdog_trips"] == []
+    # SYNC out → last encoder frame in, every cycle: positive, and never beyond the feedback deadline
+    # (1 s in lockstep), since a later frame is not this cycle's
+    answer = s["rig_answer_ms"]
+    assert 0.0 < answer["p50"] <= answer["p99"] <= answer["max"] <= 1000.0
 
 
 @pytest.mark.parametrize(

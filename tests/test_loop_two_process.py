@@ -49,11 +49,14 @@ def _check(work: Path) -> dict:
     if not s["faults"]:
         assert s["steps"] == round(DURATION_S / STEP_S)
     assert s["torque_nm"]["min"] >= 0.0 and s["torque_nm"]["max"] <= 10.0
+    # the rig's answer to each SYNC counts only if it came within the feedback deadline, half the period
+    assert 0.0 < s["rig_answer_ms"]["p50"] <= s["rig_answer_ms"]["max"] <= 0.5 * STEP_S * 1e3 + 0.5
     rig = json.loads((work / "rig.json").read_text())
     assert rig["watchdog_trips"] == [] or all(t.get("node") for t in rig["watchdog_trips"])
     # Reported, not asserted (shared machine): what a user reads in the summary.
     print(
-        f"\nrealtime 2-process: jitter p99 {s['cycle_jitter_ms']['p99']:.3f} ms, latency p99 "
+        f"\nrealtime 2-process: jitter p99 {s['cycle_jitter_ms']['p99']:.3f} ms, rig answer p99 "
+        f"{s['rig_answer_ms']['p99']:.3f} ms, latency p99 "
         f"{s['feedback_latency_ms']['p99']:.3f} ms, deadline misses {s['deadline_misses']}, "
         f"overruns {s['solve_overruns']}, faults {[f['name'] for f in s['faults']]}"
     )

@@ -1,7 +1,8 @@
 """Realtime HIL-loop benchmark: each controller flies the virtual rig on the wall clock for a while.
 
-Reports, per controller: cycle jitter, feedback latency (last encoder frame in → last torque frame out),
-deadline misses, solve overruns, fallbacks and faults; prints a Markdown table and writes JSON.
+Reports, per controller: cycle jitter, the rig's answer time (SYNC out → last encoder frame in), feedback
+latency (last encoder frame in → last torque frame out), deadline misses, solve overruns, fallbacks and
+faults; prints a Markdown table and writes JSON.
 
     python tools/bench_loop.py [--duration 60] [--quick] [--solver rti] [--rig process|thread] [--json F]
 
@@ -122,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
                 "wall_s": time.perf_counter() - t0,
                 "cycle_jitter_ms": s["cycle_jitter_ms"],
                 "feedback_latency_ms": s["feedback_latency_ms"],
+                "rig_answer_ms": s["rig_answer_ms"],
                 "solve_ms": s["solve_ms"],
                 "deadline_misses": s["deadline_misses"],
                 "solve_overruns": s["solve_overruns"],
@@ -133,14 +135,16 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(f"{name}: done in {rows[-1]['wall_s']:.1f} s", file=sys.stderr)
     print(
-        "| case | h (ms) | steps | jitter p50/p99/max (ms) | latency p50/p99/max (ms) "
-        "| solve p50/p99 (ms) | misses | overruns | fallbacks | late frames | faults |\n" + "|---" * 11 + "|"
+        "| case | h (ms) | steps | jitter p50/p99/max (ms) | rig answer p50/p99 (ms) "
+        "| latency p50/p99/max (ms) | solve p50/p99 (ms) | misses | overruns | fallbacks | late frames "
+        "| faults |\n" + "|---" * 12 + "|"
     )
     for r in rows:
-        j, lat, sv = r["cycle_jitter_ms"], r["feedback_latency_ms"], r["solve_ms"]
+        j, lat, sv, ans = r["cycle_jitter_ms"], r["feedback_latency_ms"], r["solve_ms"], r["rig_answer_ms"]
         print(
             f"| {r['case']} | {r['period_ms']:g} | {r['steps']} "
             f"| {j['p50']:.3f} / {j['p99']:.3f} / {j['max']:.3f} "
+            f"| {ans['p50']:.2f} / {ans['p99']:.2f} "
             f"| {lat['p50']:.3f} / {lat['p99']:.3f} / {lat['max']:.3f} "
             f"| {sv['p50']:.2f} / {sv['p99']:.2f} | {r['deadline_misses']} | {r['solve_overruns']} "
             f"| {r['solver_fallbacks']} | {r['frames_stale']} | {', '.join(r['faults']) or '-'} |"
