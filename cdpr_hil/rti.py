@@ -435,6 +435,10 @@ class RtiBackend:
         if ca.depends_on(ca.jacobian(ocp.dynamics(s_sym, u_sym), u_sym), u_sym):
             raise ValueError("the RTI backend needs dynamics affine in the input (torque rate)")
         self._b0 = view("B", range(1))[0]
+        # The projection's least squares, once now: numpy's first lstsq call initialises LAPACK (15 ms,
+        # more under mlockall and load), and the first step that needs it would otherwise be an armed one
+        # (a 75-135 ms step, seen to trip the winches' watchdog).
+        np.linalg.lstsq(np.eye(2), np.ones(2), rcond=None)
 
         self._prepared = False  # stages 1..N−1 hold the linearisation at (_s_mid, _u_mid)
         self._hot = False  # the stored QP iterate is the last success's
