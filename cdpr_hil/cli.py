@@ -31,6 +31,13 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def _spec_for(args: argparse.Namespace, goal) -> object:
     from cdpr_hil.ocp import OcpSpec
 
@@ -56,8 +63,15 @@ def _fly(args: argparse.Namespace, local_rig: bool) -> int:
     cfg = load_rig(args.rig)
     goal = goal_from_name(args.scenario, start_m=cfg.home.position_m)
     spec = _spec_for(args, goal)
+    solver_options = {}
+    if args.rt_iter_max is not None:
+        if args.solver != "rti":
+            print("cdpr-hil: error: --rt-iter-max is an rti option", file=sys.stderr)
+            return EXIT_USAGE
+        solver_options["rt_iter_max"] = args.rt_iter_max
     opts = RunOptions(
         solver=args.solver,
+        solver_options=solver_options,
         clock=args.clock,
         interface=args.interface,
         channel=args.channel,
@@ -184,6 +198,13 @@ def build_parser() -> argparse.ArgumentParser:
             help="solver backend (default: %(default)s)",
         )
         p.add_argument("--duration", type=float, default=5.0, help="seconds of flight (default 5)")
+        p.add_argument(
+            "--rt-iter-max",
+            type=_positive_int,
+            default=None,
+            metavar="K",
+            help="rti: IPM iterations per step (default: the controller's budget, see rti.RT_ITER_MAX)",
+        )
         p.add_argument("--horizon", type=int, default=None, help="override the horizon N")
         p.add_argument("--step", type=float, default=None, help="override the control period h (s)")
         p.add_argument("--interface", default=interface, help="python-can interface (default: %(default)s)")

@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from cdpr_hil.cli import EXIT_USAGE, main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -80,6 +82,27 @@ def test_sim_records_telemetry_for_every_step(tmp_path: Path) -> None:
     assert steps == 10
     assert rows["world/payload"] == steps
     assert all(rows[f"plots/torque/{i}"] == steps for i in range(1, 5))
+
+
+def test_sim_passes_the_real_time_budget_and_refuses_it_for_ipopt(monkeypatch, capsys) -> None:
+    from cdpr_hil import rti
+
+    budgets = []
+    init = rti.RtiBackend.__init__
+
+    def spy(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        budgets.append(self._rt_iter_max)
+
+    monkeypatch.setattr(rti.RtiBackend, "__init__", spy)
+    argv = ["sim", "--variant", "no-jerk", "--horizon", "20", "--duration", "0.05"]
+    assert main([*argv, "--rt-iter-max", "2"]) == 0
+    assert main(argv) == 0
+    assert budgets == [2, rti.RT_ITER_MAX["no-jerk"]]
+    assert main([*argv, "--solver", "ipopt", "--rt-iter-max", "2"]) == EXIT_USAGE
+    assert "--rt-iter-max is an rti option" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*argv, "--rt-iter-max", "0"])
 
 
 def test_replay_rebuilds_telemetry_from_a_can_log(tmp_path: Path) -> None:

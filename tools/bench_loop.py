@@ -51,7 +51,9 @@ def process_bus() -> tuple[str, str, bool] | None:
     return None
 
 
-def fly_two_processes(name: str, duration_s: float, solver: str, bus: tuple[str, str, bool]) -> dict:
+def fly_two_processes(
+    name: str, duration_s: float, solver: str, bus: tuple[str, str, bool], rt_iter_max: int | None = None
+) -> dict:
     interface, channel, netns = bus
     scenario, variant = CLI_CASES[name]
     step_s = paper_cases()[name].spec.step_s
@@ -59,13 +61,14 @@ def fly_two_processes(name: str, duration_s: float, solver: str, bus: tuple[str,
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
         work = Path(tmp)
         flags = f"--interface {interface} --channel {channel}"
+        budget = "" if rt_iter_max is None else f"--rt-iter-max {rt_iter_max}"
         script = f"""
 {NETNS_SETUP if netns else "true"}
 {py} -m cdpr_hil rig-sim {flags} --clock realtime --period {step_s} 2> {work}/rig.err &
 RIG=$!
 for i in $(seq 100); do grep -q ready {work}/rig.err && break; sleep 0.1; done
 {py} -m cdpr_hil sim {flags} --external-rig --clock realtime --scenario {scenario} --variant {variant} \
-    --solver {solver} --duration {duration_s} --summary {work}/ctl.json > {work}/ctl.out 2>&1
+    --solver {solver} {budget} --duration {duration_s} --summary {work}/ctl.json > {work}/ctl.out 2>&1
 kill -INT $RIG; wait $RIG
 """
         cmd = ["unshare", "-n", "sh", "-c", script] if netns else ["sh", "-c", script]
@@ -76,10 +79,11 @@ kill -INT $RIG; wait $RIG
         return json.loads(summary.read_text())
 
 
-def fly_in_process(name: str, duration_s: float, solver: str) -> dict:
+def fly_in_process(name: str, duration_s: float, solver: str, rt_iter_max: int | None = None) -> dict:
     cfg = RigConfig()
     case = paper_cases()[name]
-    options = RunOptions(solver=solver, clock="realtime", signals=False)
+    budget = {} if rt_iter_max is None else {"rt_iter_max": rt_iter_max}
+    options = RunOptions(solver=solver, clock="realtime", signals=False, solver_options=budget)
     return fly(cfg, case.spec, case.goal(cfg), duration_s, options, log=lambda m: None)
 
 
@@ -88,6 +92,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=60.0, help="seconds of flight per controller")
     p.add_argument("--quick", action="store_true", help="5 s per controller")
     p.add_argument("--solver", default="rti")
+    p.add_argument(
+        "--rt-iter-max",
+        type=int,
+        default=None,
+        metavar="K",
+        help="rti: IPM iterations per step (default: each controller's budget)",
+    )
     p.add_argument(
         "--rig",
         choices=["process", "thread"],
@@ -110,13 +121,14 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         t0 = time.perf_counter()
         if bus is not None:
-            s = fly_two_processes(name, duration, args.solver, bus)
+            s = fly_two_processes(name, duration, args.solver, bus, args.rt_iter_max)
         else:
-            s = fly_in_process(name, duration, args.solver)
+            s = fly_in_process(name, duration, args.solver, args.rt_iter_max)
         rows.append(
             {
                 "case": name,
                 "solver": args.solver,
+                "rt_iter_max": args.rt_iter_max,
                 "rig": rig,
                 "period_ms": paper_cases()[name].spec.step_s * 1e3,
                 "steps": s["steps"],
