@@ -489,6 +489,10 @@ class HilLoop:
         winches are disarmed meanwhile, so a slow solve here trips nothing."""
         c = self.controller
         c.step(0.0, state, self.torque)
+        if self._prepare_next is not None:
+            # The first armed step's linearisation too: its guess is this plan shifted once, as after
+            # any step, and the preparation's own first call is not paid inside an armed cycle.
+            self._prepare_next()
         c.steps = c.failures = c.fallbacks = 0
         # What the winches sent meanwhile (heartbeats) is handled now, not inside the next deadline.
         self.winches.poll(0.0)

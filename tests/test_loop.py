@@ -63,6 +63,25 @@ def test_figure_eight_over_the_bus_tracks_like_the_in_process_loop(cfg: RigConfi
     assert 0.0 < answer["p50"] <= answer["p99"] <= answer["max"] <= 1000.0
 
 
+def test_every_armed_step_finds_its_linearisation_prepared(cfg: RigConfig, monkeypatch) -> None:
+    """The warm-up solve before arming also prepares the first armed step (split RTI), so no armed step
+    linearises inside its own measurement-to-command latency."""
+    from cdpr_hil import rti
+
+    prepared_here = []
+    solve = rti.RtiBackend.solve
+
+    def spy(self, *args, **kwargs):
+        result = solve(self, *args, **kwargs)
+        prepared_here.append(self.timing.prepared_here)
+        return result
+
+    monkeypatch.setattr(rti.RtiBackend, "solve", spy)
+    s = fly(cfg, FAST, FigureEight(), 0.1, RunOptions(solver="rti", signals=False))
+    assert s["faults"] == [] and s["steps"] == 10
+    assert prepared_here == [True] + [False] * 10  # the warm-up prepares itself, the armed steps do not
+
+
 @pytest.mark.parametrize(
     ("faults", "name"),
     [
