@@ -230,6 +230,7 @@ class Estimator:
         self._rates = np.zeros(cfg.rig.n_winches)
         self.missing_cycles = np.zeros(cfg.rig.n_winches, dtype=int)
         self.last_fk: kin.FkResult | None = None
+        self.last_fk_input: tuple[np.ndarray, np.ndarray] | None = None  # (lengths, start pose)
 
     def update(self, fb: Feedback, nodes: tuple[int, ...], step_s: float) -> tuple[np.ndarray, kin.FkResult]:
         for i, node in enumerate(nodes):
@@ -245,10 +246,12 @@ class Estimator:
         lengths = self.encoder.lengths_m(self._counts)
         speed = float(np.max(np.abs(self.encoder.rates_mps(self._rates))))
         self.bound_m = self.base_bound_m + self.latch_skew_s * speed
+        start = self.position
         fk = kin.forward_kinematics(
-            w, lengths, self.position, residual_bound_m=self.bound_m, step_tol_m=self.step_tol_m
+            w, lengths, start, residual_bound_m=self.bound_m, step_tol_m=self.step_tol_m
         )
         self.last_fk = fk
+        self.last_fk_input = (lengths, start)  # what a fault report names
         if fk.converged and np.all(np.isfinite(fk.position_m)):
             self.position = fk.position_m
         velocity = kin.velocity_from_rates(w, self.position, self.encoder.rates_mps(self._rates))
@@ -375,8 +378,11 @@ class HilLoop:
                 f"no feedback from winch(es) {silent} for > {self.lc.max_missing_cycles} cycles",
             )
         if not fk.converged or not np.all(np.isfinite(state)):
+            lengths, start = self.estimator.last_fk_input or (None, None)
             raise LoopFault(
-                "estimate_invalid", f"forward kinematics did not converge ({fk.iterations} iterations)"
+                "estimate_invalid",
+                f"forward kinematics did not converge ({fk.iterations} iterations; cable lengths "
+                f"{np.asarray(lengths).tolist()} m from {np.asarray(start).tolist()} m)",
             )
         if not fk.consistent:
             raise LoopFault(

@@ -420,6 +420,7 @@ def test_nan_or_inf_in_the_estimate_stops_the_run_safely(
     run = fc.fly_case(cfg, FAST, FigureEight(), 0.5, can_log=log, on_built=poison)
     s = run.summary
     assert [f["name"] for f in s["faults"]] == ["estimate_invalid"]
+    assert "cable lengths [" in s["faults"][0]["detail"]  # what the estimate was made from, for the log
     assert [t["to"] for t in s["transitions"]][-3:] == ["FAULT", "STOPPING", "IDLE"]
     assert all(run.rig_summary["nodes"][n]["state"] == "DISARMED" for n in "1234")
     bus = fc.read_can_log(log, cfg, FAST.step_s)
