@@ -40,3 +40,14 @@ def compiled_solver_cache(tmp_path_factory: pytest.TempPathFactory):
         os.environ.pop("CDPR_HIL_CACHE", None)
     else:
         os.environ["CDPR_HIL_CACHE"] = previous
+
+
+@pytest.fixture(scope="module")
+def module_solver_cache(tmp_path_factory: pytest.TempPathFactory):
+    """A module's own cache of compiled solver code instead of the run's (one compile per module): for the
+    RTI modules, which corrupt cache entries on purpose and compare backends built from the same code."""
+    path = tmp_path_factory.mktemp("cdpr-hil-cache")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("CDPR_HIL_CACHE", str(path))
+    yield path
+    mp.undo()

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,14 +20,7 @@ from cdpr_hil.rti import SCALED_PENALTY, QpScaling, RtiBackend, stage_functions
 TOL = 1e-5  # plant limits, relative to the bound (as tests/test_nmpc.py)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def solver_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One compile per module: every RTI test here shares this cache directory."""
-    path = tmp_path_factory.mktemp("cdpr-hil-cache")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("CDPR_HIL_CACHE", str(path))
-    yield path
-    mp.undo()
+pytestmark = pytest.mark.usefixtures("module_solver_cache")  # see tests/conftest.py
 
 
 _REFERENCES: dict[tuple, object] = {}

@@ -6,7 +6,6 @@ its own expand. Nothing here is timed (tools/bench_nmpc.py, tools/bench_hpipm.py
 from __future__ import annotations
 
 import ctypes
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,13 +21,7 @@ from cdpr_hil.rti import RtiBackend
 TIGHT = {"tol_stat": 1e-10, "tol_eq": 1e-10, "tol_ineq": 1e-10, "tol_comp": 1e-10, "iter_max": 100}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def solver_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("cdpr-hil-cache")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("CDPR_HIL_CACHE", str(path))
-    yield path
-    mp.undo()
+pytestmark = pytest.mark.usefixtures("module_solver_cache")  # see tests/conftest.py
 
 
 def converged_problem(cfg: RigConfig, spec: OcpSpec) -> tuple[Ocp, np.ndarray, np.ndarray, Plan]:
