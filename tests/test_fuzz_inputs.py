@@ -122,8 +122,9 @@ def test_the_c_decoder_agrees_with_the_python_one_on_any_frame(c_harness: Path, 
             data = seal(fid, data)
         lines.append(f"F {fid} {int(extended)} {data.hex() or '-'}")
         expected.append(_python_verdict(fid, extended, data))
-    out = subprocess.run([str(c_harness)], input="\n".join(lines) + "\n", capture_output=True, text=True,
-                         check=True)  # fmt: skip
+    out = subprocess.run(
+        [str(c_harness)], input="\n".join(lines) + "\n", capture_output=True, text=True, check=True
+    )
     assert out.stdout.splitlines() == expected
 
 
@@ -167,8 +168,12 @@ def test_the_winch_firmware_rejects_garbage_and_raises_nothing(batch, armed) -> 
             # Garbage only: a frame the protocol could accept (sealed and in range) is not garbage.
             data = bytearray(frame.data)
             data[0] = fp.frame_crc(frame.arbitration_id, data) ^ 0xA5  # a checksum that is always wrong
-            frame = can.Message(arbitration_id=frame.arbitration_id, data=bytes(data),
-                                is_extended_id=False, is_remote_frame=frame.is_remote_frame)  # fmt: skip
+            frame = can.Message(
+                arbitration_id=frame.arbitration_id,
+                data=bytes(data),
+                is_extended_id=False,
+                is_remote_frame=frame.is_remote_frame,
+            )
         if not fw.listens_to(frame):
             continue  # the acceptance filter, as the rig applies it
         delivered += 1
@@ -193,8 +198,11 @@ def test_the_virtual_rig_takes_any_frame_without_an_internal_error(cfg: RigConfi
         for frame in batch:
             bus.send(frame)
         bus.send(fp.encode(fp.Sync(count=0)))  # a last SYNC: once the rig has taken it, it took the rest
-        syncs = 1 + sum(1 for f in batch if f.arbitration_id == fc.SYNC_ID and not f.is_extended_id
-                        and not f.is_error_frame)  # fmt: skip
+        syncs = 1 + sum(
+            1
+            for f in batch
+            if f.arbitration_id == fc.SYNC_ID and not f.is_extended_id and not f.is_error_frame
+        )
         deadline = time.monotonic() + 5.0
         while rig.state.syncs < syncs and time.monotonic() < deadline:
             time.sleep(0.002)
@@ -216,8 +224,13 @@ def test_the_virtual_rig_takes_any_frame_without_an_internal_error(cfg: RigConfi
 _KNOWN = {
     "rig": ["mass_kg", "winch_radius_m", "gravity_mps2", "winches_m"],
     "limits": [
-        "torque_min_nm", "torque_max_nm", "torque_rate_max_nmps", "jerk_max_mps3", "z_min_m", "z_max_m"
-    ],  # fmt: skip
+        "torque_min_nm",
+        "torque_max_nm",
+        "torque_rate_max_nmps",
+        "jerk_max_mps3",
+        "z_min_m",
+        "z_max_m",
+    ],
     "winch": ["inertia_kgm2", "viscous_nms", "coulomb_nm"],
     "encoder": ["counts_per_rev"],
     "home": ["position_m"],
@@ -347,10 +360,21 @@ def test_the_cli_refuses_a_bad_goal_file_naming_the_line(tmp_path: Path, capsys)
 
 @settings(max_examples=300, deadline=None)
 @given(
-    st.sampled_from(["--stuck-encoder", "--jump-encoder", "--silent-node", "--push", "--slip",
-                     "--frame-loss-pct", "--latency-ms", "--encoder-noise-counts", "--seed"]),
+    st.sampled_from(
+        [
+            "--stuck-encoder",
+            "--jump-encoder",
+            "--silent-node",
+            "--push",
+            "--slip",
+            "--frame-loss-pct",
+            "--latency-ms",
+            "--encoder-noise-counts",
+            "--seed",
+        ]
+    ),
     st.text(alphabet="0123456789-+.,:@eEnaif x", max_size=16),
-)  # fmt: skip
+)
 def test_fault_options_refuse_bad_values_as_usage_errors(flag: str, value: str) -> None:
     parser = argparse.ArgumentParser(exit_on_error=False)
     faults_cli.add_arguments(parser)
@@ -452,6 +476,7 @@ def test_garbage_on_the_bus_is_rejected_and_counted_on_both_sides_while_the_run_
     """Unknown and extended ids, protocol ids with a wrong length or a wrong checksum, and replays of
     frames 1–300 cycles old, four frames a cycle from a third node. The run completes; each side counts
     exactly the malformed frames addressed to it, by reason; no torque but the controller's is applied."""
+
     def hook(k: int, tap: fc.BusTap, noise: fc.NoiseNode | None) -> None:
         assert noise is not None
         noise.record(k)

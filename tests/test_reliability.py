@@ -84,6 +84,56 @@ def test_the_campaign_flies_what_app_fly_flies(cfg_module: RigConfig, tmp_path: 
     }
 
 
+def test_a_realtime_trial_disturbed_before_its_fault_is_flown_again(
+    cfg_module: RigConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The retry rule of ``run_case`` on the realtime overrun row: a trial that faulted before the injection
+    is discarded and named, one that faulted after it is the row's verdict, lockstep is never retried."""
+    case = next(c for c in QUICK if c.key == "solver_overrun 15 ms once")
+    real = fc._run_loop_case
+    trials: list[float | None] = []
+
+    def disturbed_first(*args, **kwargs) -> dict:
+        row = real(*args, **kwargs)
+        if not trials:  # the first trial as if a watchdog had tripped 120 ms before the injection
+            row.update(detected=["winch_fault"], t_detect_ms=-120.0, fault_detail="winch 2 reports FAULT")
+            row["problems"].append("expected harmless: faults ['winch_fault']")
+            row["passed"] = False
+        trials.append(row["t_detect_ms"])
+        return row
+
+    monkeypatch.setattr(fc, "_run_loop_case", disturbed_first)
+    row = fc.run_case(case, cfg_module, tmp_path)
+    assert len(trials) >= 2 and trials[0] == -120.0
+    assert row["discarded_trials"][0] == (
+        "trial 1: winch_fault 120 ms before the injection (winch 2 reports FAULT)"
+    )
+    assert row["passed"], row["problems"]
+
+    # Every trial disturbed: the row fails after REALTIME_TRIALS and says why.
+    def always_disturbed(*args, **kwargs) -> dict:
+        return {"detected": ["winch_silent"], "t_detect_ms": -40.0, "fault_detail": "winch 1 silent",
+                "problems": [], "passed": True}  # fmt: skip
+
+    monkeypatch.setattr(fc, "_run_loop_case", always_disturbed)
+    row = fc.run_case(case, cfg_module, tmp_path)
+    assert len(row["discarded_trials"]) == fc.REALTIME_TRIALS and not row["passed"]
+    assert "every realtime trial was disturbed" in row["problems"][-1]
+
+    # A fault after the injection, or any lockstep row, is never flown again.
+    calls = []
+
+    def after_injection(*args, **kwargs) -> dict:
+        calls.append(1)
+        return {"detected": ["winch_fault"], "t_detect_ms": 30.0, "fault_detail": "", "problems": ["x"],
+                "passed": False}  # fmt: skip
+
+    monkeypatch.setattr(fc, "_run_loop_case", after_injection)
+    assert not fc.run_case(case, cfg_module, tmp_path)["passed"] and len(calls) == 1
+    monkeypatch.setattr(fc, "_run_loop_case", always_disturbed)
+    assert fc.run_case(BASELINE, cfg_module, tmp_path)["discarded_trials"] == []
+
+
 # ---------------------------------------------------------------------------------------------------------
 # the quick soak
 # ---------------------------------------------------------------------------------------------------------

@@ -477,8 +477,9 @@ def fly_case(
         buses.append(rig_bus)
         if noise_seed is not None:
             noise = NoiseNode(channel, noise_seed, keep_sent=noise_log)
-        rig = VirtualRig(cfg, rig_bus, clock=clock, period_s=spec.step_s, faults=faults or FaultConfig(),
-                         sim=sim)  # fmt: skip
+        rig = VirtualRig(
+            cfg, rig_bus, clock=clock, period_s=spec.step_s, faults=faults or FaultConfig(), sim=sim
+        )
         if trace:
             wt.attach(rig)
         rig.start()
@@ -525,8 +526,20 @@ def fly_case(
     summary["goal"] = goal.name
     if sink is not None and hasattr(sink, "stats"):
         after["telemetry"] = sink.stats().as_dict()
-    return Run(summary, rs, can_log, rrd, wt, loop, tap, dict(noise.sent) if noise else {},
-               noise.sent_frames if noise else None, time.perf_counter() - t0, lines, after)  # fmt: skip
+    return Run(
+        summary,
+        rs,
+        can_log,
+        rrd,
+        wt,
+        loop,
+        tap,
+        dict(noise.sent) if noise else {},
+        noise.sent_frames if noise else None,
+        time.perf_counter() - t0,
+        lines,
+        after,
+    )
 
 
 def world_goes_on(channel: str, rig: VirtualRig, periods: int) -> None:
@@ -595,8 +608,9 @@ def read_can_log(path: Path, cfg: RigConfig, step_s: float) -> dict:
         readable, error = False, f"{type(exc).__name__}: {exc}"
     all_t = [t for ts in torques.values() for t in ts]
     # 1 mN·m is the frame's resolution: a value rounds by at most half of it, a difference by one.
-    rate = max((float(np.max(np.abs(np.diff(ts)))) / step_s for ts in torques.values() if len(ts) > 1),
-               default=0.0)  # fmt: skip
+    rate = max(
+        (float(np.max(np.abs(np.diff(ts)))) / step_s for ts in torques.values() if len(ts) > 1), default=0.0
+    )
     out_of_box = sum(1 for t in all_t if not lim.torque_min_nm - 5e-4 <= t <= lim.torque_max_nm + 5e-4)
     out_of_rate = sum(
         int(np.sum(np.abs(np.diff(ts)) > lim.torque_rate_max_nmps * step_s + 1e-3))
@@ -705,127 +719,261 @@ def cases(full: bool) -> list[Case]:
     ]
     for pct, quick in ((1, True), (5, False), (20, True)):
         c.append(
-            Case("frame_loss", f"{pct} %", EITHER if pct < 20 else DETECTED,
-                 "a lost feedback frame is carried for <= 3 cycles and a lost command is held by the winch; "
-                 "a winch silent 4 cycles, a winch whose watchdog tripped, a lost ARM are named and stopped "
-                 "(a winch takes the TorqueCmd or SYNC after 2 lost ones, protocol 1.1: at 1 % a trip or a "
-                 "silent winch comes about once in 48 min, at 5 % every ~12 s; a lost ARM is not resent)",
-                 names=LINK_FAULTS, faults=FaultConfig(frame_loss_fraction=pct / 100, seed=pct),
-                 detect_cycles=None, quick=quick)  # fmt: skip
+            Case(
+                "frame_loss",
+                f"{pct} %",
+                EITHER if pct < 20 else DETECTED,
+                "a lost feedback frame is carried for <= 3 cycles and a lost command is held by the winch; "
+                "a winch silent 4 cycles, a winch whose watchdog tripped, a lost ARM are named and stopped "
+                "(a winch takes the TorqueCmd or SYNC after 2 lost ones, protocol 1.1: at 1 % a trip or a "
+                "silent winch comes about once in 48 min, at 5 % every ~12 s; a lost ARM is not resent)",
+                names=LINK_FAULTS,
+                faults=FaultConfig(frame_loss_fraction=pct / 100, seed=pct),
+                detect_cycles=None,
+                quick=quick,
+            )
         )
     h = FAST.step_s
-    for lat, jit, quick in ((0.5, 0.0, False), (1.0, 0.0, True), (2.0, 0.0, False), (0.0, 2.0, True),
-                            (1.0, 1.0, False)):  # fmt: skip
+    for lat, jit, quick in (
+        (0.5, 0.0, False),
+        (1.0, 0.0, True),
+        (2.0, 0.0, False),
+        (0.0, 2.0, True),
+        (1.0, 1.0, False),
+    ):
         c.append(
-            Case("latency+jitter", f"{lat:g}+U(0,{jit:g}) cycles", HARMLESS,
-                 "commands reach the winches late (a dead time the NMPC does not model): tracking degrades, "
-                 "no limit is at stake; the watchdog (5 cycles) is not reached",
-                 faults=FaultConfig(latency_s=lat * h, jitter_s=jit * h, seed=3), quick=quick,
-                 max_error_m=0.45)  # fmt: skip
+            Case(
+                "latency+jitter",
+                f"{lat:g}+U(0,{jit:g}) cycles",
+                HARMLESS,
+                "commands reach the winches late (a dead time the NMPC does not model): tracking degrades, "
+                "no limit is at stake; the watchdog (5 cycles) is not reached",
+                faults=FaultConfig(latency_s=lat * h, jitter_s=jit * h, seed=3),
+                quick=quick,
+                max_error_m=0.45,
+            )
         )
     for sigma, quick in ((2.0, True), (20.0, False), (100.0, True)):
         c.append(
-            Case("encoder_noise", f"σ {sigma:g} counts", EITHER,
-                 "noise well below the FK residual bound (1.1 mm RMS of the residuals: σ ≈ 2 mm, ~115 "
-                 "counts, at the home pose) only blurs the estimate; a noisier encoder makes it inconsistent "
-                 "and is named",
-                 names=("fk_residual",), faults=FaultConfig(encoder_noise_counts=sigma, seed=4),
-                 detect_cycles=None, quick=quick)  # fmt: skip
+            Case(
+                "encoder_noise",
+                f"σ {sigma:g} counts",
+                EITHER,
+                "noise well below the FK residual bound (1.1 mm RMS of the residuals: σ ≈ 2 mm, ~115 "
+                "counts, at the home pose) only blurs the estimate; a noisier encoder makes it inconsistent "
+                "and is named",
+                names=("fk_residual",),
+                faults=FaultConfig(encoder_noise_counts=sigma, seed=4),
+                detect_cycles=None,
+                quick=quick,
+            )
         )
     c.append(
-        Case("stuck_encoder", "node 2", DETECTED,
-             "a moving payload with one encoder frozen has inconsistent cable lengths within cycles",
-             names=ESTIMATE_FAULTS, faults=FaultConfig(stuck_encoder=StuckEncoder(2, INJECT_S)),
-             inject_s=INJECT_S, detect_cycles=10)  # fmt: skip
+        Case(
+            "stuck_encoder",
+            "node 2",
+            DETECTED,
+            "a moving payload with one encoder frozen has inconsistent cable lengths within cycles",
+            names=ESTIMATE_FAULTS,
+            faults=FaultConfig(stuck_encoder=StuckEncoder(2, INJECT_S)),
+            inject_s=INJECT_S,
+            detect_cycles=10,
+        )
     )
     for counts, quick in ((20, True), (200, False), (2000, True)):
         c.append(
-            Case("jump_encoder", f"{counts} counts", EITHER if counts < 1000 else DETECTED,
-                 f"a {counts * 0.0192:.2f} mm miscount on one cable: below the residual bound (1.1 mm RMS, "
-                 "a ~4.4 mm error on one cable, ~230 counts, at the home pose) it is a pose bias of that "
-                 "size; near it, it is named once the geometry amplifies it; far above it, at once",
-                 names=ESTIMATE_FAULTS, faults=FaultConfig(jump_encoder=EncoderJump(1, counts, INJECT_S)),
-                 inject_s=INJECT_S, quick=quick, detect_cycles=5 if counts >= 1000 else None)  # fmt: skip
+            Case(
+                "jump_encoder",
+                f"{counts} counts",
+                EITHER if counts < 1000 else DETECTED,
+                f"a {counts * 0.0192:.2f} mm miscount on one cable: below the residual bound (1.1 mm RMS, "
+                "a ~4.4 mm error on one cable, ~230 counts, at the home pose) it is a pose bias of that "
+                "size; near it, it is named once the geometry amplifies it; far above it, at once",
+                names=ESTIMATE_FAULTS,
+                faults=FaultConfig(jump_encoder=EncoderJump(1, counts, INJECT_S)),
+                inject_s=INJECT_S,
+                quick=quick,
+                detect_cycles=5 if counts >= 1000 else None,
+            )
         )
     c.append(
-        Case("silent_node", "node 2", DETECTED,
-             "no feedback for > 3 cycles is winch_silent; the winch still hears, so the DISARM brakes it",
-             names=("winch_silent",), faults=FaultConfig(silent_node=SilentNode(2, INJECT_S)),
-             inject_s=INJECT_S)  # fmt: skip
+        Case(
+            "silent_node",
+            "node 2",
+            DETECTED,
+            "no feedback for > 3 cycles is winch_silent; the winch still hears, so the DISARM brakes it",
+            names=("winch_silent",),
+            faults=FaultConfig(silent_node=SilentNode(2, INJECT_S)),
+            inject_s=INJECT_S,
+        )
     )
     for mm, quick in ((1, True), (10, True), (50, False)):
         c.append(
-            Case("slip", f"{mm} mm", EITHER if mm < 5 else DETECTED,
-                 "a slip below the residual bound (~4.4 mm on one cable at the home pose) is a pose bias of "
-                 "that size; above it the lengths are inconsistent",
-                 names=ESTIMATE_FAULTS, faults=FaultConfig(slip=Slip(3, mm / 1000, INJECT_S)),
-                 inject_s=INJECT_S, quick=quick)  # fmt: skip
+            Case(
+                "slip",
+                f"{mm} mm",
+                EITHER if mm < 5 else DETECTED,
+                "a slip below the residual bound (~4.4 mm on one cable at the home pose) is a pose bias of "
+                "that size; above it the lengths are inconsistent",
+                names=ESTIMATE_FAULTS,
+                faults=FaultConfig(slip=Slip(3, mm / 1000, INJECT_S)),
+                inject_s=INJECT_S,
+                quick=quick,
+            )
         )
     for force, dur, quick in ((10.0, 0.1, False), (30.0, 0.2, True)):
         c.append(
-            Case("push", f"{force:g} N × {dur:g} s", HARMLESS,
-                 "a disturbance the controller rejects: the payload is displaced (that is the push), no "
-                 "limit is at stake, and it is back on the fault-free track within 2 s",
-                 faults=FaultConfig(push=Push((force, 0.0, 0.0), INJECT_S, dur)), inject_s=INJECT_S,
-                 quick=quick, max_error_m=math.inf, recover_s=2.0)  # fmt: skip
+            Case(
+                "push",
+                f"{force:g} N × {dur:g} s",
+                HARMLESS,
+                "a disturbance the controller rejects: the payload is displaced (that is the push), no "
+                "limit is at stake, and it is back on the fault-free track within 2 s",
+                faults=FaultConfig(push=Push((force, 0.0, 0.0), INJECT_S, dur)),
+                inject_s=INJECT_S,
+                quick=quick,
+                max_error_m=math.inf,
+                recover_s=2.0,
+            )
         )
     c.append(
-        Case("push", "80 N × 0.2 s", DETECTED,
-             "a blow that throws the payload up into the winches' plane must be named (pose out of bounds)",
-             names=ESTIMATE_FAULTS, faults=FaultConfig(push=Push((80.0, 0.0, 0.0), INJECT_S, 0.2)),
-             inject_s=INJECT_S, detect_cycles=None),
-    )  # fmt: skip
+        Case(
+            "push",
+            "80 N × 0.2 s",
+            DETECTED,
+            "a blow that throws the payload up into the winches' plane must be named (pose out of bounds)",
+            names=ESTIMATE_FAULTS,
+            faults=FaultConfig(push=Push((80.0, 0.0, 0.0), INJECT_S, 0.2)),
+            inject_s=INJECT_S,
+            detect_cycles=None,
+        ),
+    )
     c += [
-        Case("solver_fail", "5 steps", HARMLESS,
-             "a failed solve applies the previous plan's next input (counted); 5 in a row is tolerated",
-             solver="campaign-fail", solver_options={"window": (10, 5)}),
-        Case("solver_fail", "30 steps", DETECTED,
-             "more than 20 fallbacks in a row is solver_fallbacks",
-             names=("solver_fallbacks",), solver="campaign-fail", solver_options={"window": (10, 30)},
-             detect_cycles=25),
-        Case("solver_fail", "IPOPT max_iter=1", DETECTED,
-             "the real IPOPT stopped after one iteration fails every step: held torque, then "
-             "solver_fallbacks",
-             names=("solver_fallbacks",), solver="ipopt", solver_options={"max_iter": 1}, detect_cycles=25),
-        Case("solver_nan", "NaN plan, 'success'", DETECTED,
-             "a plan with NaN must count as a failed solve and, persisting, stop the run",
-             names=("solver_fallbacks",), solver="campaign-nan", solver_options={"window": (10, 1000)},
-             detect_cycles=25),
-        Case("solver_overrun", "15 ms once", HARMLESS,
-             "realtime, 50 Hz: a solve 15 ms too long (over the 16 ms budget) leaves ~40 ms between two "
-             "commands, inside the 50 ms watchdog; the overrun is counted. (At 30 ms the gap is the period "
-             "plus the overrun plus the solve, past 50 ms: that is the next row's case)",
-             clock="realtime", spec=RT_SPEC, goal=RT_GOAL, duration_s=1.5, solver="campaign-slow",
-             solver_options={"window": (25, 1), "delay_s": 0.015}, max_error_m=0.2),
-        Case("solver_overrun", "80 ms once", DETECTED,
-             "realtime: 80 ms without a command trips every winch's 50 ms watchdog (they brake on their "
-             "own); the loop sees FAULT in their next heartbeat and stops",
-             names=LINK_FAULTS, clock="realtime", spec=RT_SPEC, goal=RT_GOAL, duration_s=1.5,
-             solver="campaign-slow", solver_options={"window": (25, 1), "delay_s": 0.08}, detect_cycles=15),
-        Case("garbage", "4 frames/cycle", HARMLESS,
-             "unknown and extended ids, protocol ids with a wrong length or checksum and replayed frames are "
-             "rejected and counted by both sides; a replay costs the real frame after it (counter rule)",
-             garbage=4, max_error_m=None),
-        Case("winch_left_armed", "node 2 disarmed in flight", DETECTED,
-             "a winch that brakes in flight (DISARMED by another node; on the rig also a reboot) is named "
-             "from its next heartbeat (winch_not_armed), or sooner by the lengths it holds while the payload "
-             "moves (fk_residual); the stop's first DISARM collides with the forged counter and is applied "
-             "anyway (DISARM is fail-safe), the violation counted",
-             names=("winch_not_armed", "winch_fault") + ESTIMATE_FAULTS, forged_disarm_step=30,
-             detect_cycles=11),
-        Case("bus_off", "controller bus at SYNC 30", DETECTED,
-             "the controller's python-can bus is shut down mid-run: the loop faults and takes the stop path "
-             "(which cannot reach the winches); the winches are left to their watchdog",
-             names=("internal_error", "bus_off"), bus_off_step=30, detect_cycles=2),
-        Case("bus_off", "realtime, controller bus", DETECTED,
-             "realtime: the winches' watchdogs brake them 50 ms after the last command; the loop faults",
-             names=("internal_error", "bus_off"), clock="realtime", spec=RT_SPEC, goal=RT_GOAL,
-             duration_s=1.5, bus_off_step=40, detect_cycles=2, quick=False),
-        Case("controller_killed", "kill -9, realtime, 2 processes", DETECTED,
-             "the rig's winches brake on their watchdog within 50 ms + 1 tick of the last command; nothing "
-             "is named by a dead controller: the rig's watchdog_trips are the detection",
-             names=("watchdog",), runner="two_process_kill", clock="realtime", detect_cycles=None),
-    ]  # fmt: skip
+        Case(
+            "solver_fail",
+            "5 steps",
+            HARMLESS,
+            "a failed solve applies the previous plan's next input (counted); 5 in a row is tolerated",
+            solver="campaign-fail",
+            solver_options={"window": (10, 5)},
+        ),
+        Case(
+            "solver_fail",
+            "30 steps",
+            DETECTED,
+            "more than 20 fallbacks in a row is solver_fallbacks",
+            names=("solver_fallbacks",),
+            solver="campaign-fail",
+            solver_options={"window": (10, 30)},
+            detect_cycles=25,
+        ),
+        Case(
+            "solver_fail",
+            "IPOPT max_iter=1",
+            DETECTED,
+            "the real IPOPT stopped after one iteration fails every step: held torque, then solver_fallbacks",
+            names=("solver_fallbacks",),
+            solver="ipopt",
+            solver_options={"max_iter": 1},
+            detect_cycles=25,
+        ),
+        Case(
+            "solver_nan",
+            "NaN plan, 'success'",
+            DETECTED,
+            "a plan with NaN must count as a failed solve and, persisting, stop the run",
+            names=("solver_fallbacks",),
+            solver="campaign-nan",
+            solver_options={"window": (10, 1000)},
+            detect_cycles=25,
+        ),
+        Case(
+            "solver_overrun",
+            "15 ms once",
+            HARMLESS,
+            "realtime, 50 Hz: a solve 15 ms too long (over the 16 ms budget) leaves ~40 ms between two "
+            "commands, inside the 50 ms watchdog; the overrun is counted. (At 30 ms the gap is the period "
+            "plus the overrun plus the solve, past 50 ms: that is the next row's case)",
+            clock="realtime",
+            spec=RT_SPEC,
+            goal=RT_GOAL,
+            duration_s=1.5,
+            solver="campaign-slow",
+            solver_options={"window": (25, 1), "delay_s": 0.015},
+            max_error_m=0.2,
+        ),
+        Case(
+            "solver_overrun",
+            "80 ms once",
+            DETECTED,
+            "realtime: 80 ms without a command trips every winch's 50 ms watchdog (they brake on their "
+            "own); the loop sees FAULT in their next heartbeat and stops",
+            names=LINK_FAULTS,
+            clock="realtime",
+            spec=RT_SPEC,
+            goal=RT_GOAL,
+            duration_s=1.5,
+            solver="campaign-slow",
+            solver_options={"window": (25, 1), "delay_s": 0.08},
+            detect_cycles=15,
+        ),
+        Case(
+            "garbage",
+            "4 frames/cycle",
+            HARMLESS,
+            "unknown and extended ids, protocol ids with a wrong length or checksum and replayed frames are "
+            "rejected and counted by both sides; a replay costs the real frame after it (counter rule)",
+            garbage=4,
+            max_error_m=None,
+        ),
+        Case(
+            "winch_left_armed",
+            "node 2 disarmed in flight",
+            DETECTED,
+            "a winch that brakes in flight (DISARMED by another node; on the rig also a reboot) is named "
+            "from its next heartbeat (winch_not_armed), or sooner by the lengths it holds while the payload "
+            "moves (fk_residual); the stop's first DISARM collides with the forged counter and is applied "
+            "anyway (DISARM is fail-safe), the violation counted",
+            names=("winch_not_armed", "winch_fault") + ESTIMATE_FAULTS,
+            forged_disarm_step=30,
+            detect_cycles=11,
+        ),
+        Case(
+            "bus_off",
+            "controller bus at SYNC 30",
+            DETECTED,
+            "the controller's python-can bus is shut down mid-run: the loop faults and takes the stop path "
+            "(which cannot reach the winches); the winches are left to their watchdog",
+            names=("internal_error", "bus_off"),
+            bus_off_step=30,
+            detect_cycles=2,
+        ),
+        Case(
+            "bus_off",
+            "realtime, controller bus",
+            DETECTED,
+            "realtime: the winches' watchdogs brake them 50 ms after the last command; the loop faults",
+            names=("internal_error", "bus_off"),
+            clock="realtime",
+            spec=RT_SPEC,
+            goal=RT_GOAL,
+            duration_s=1.5,
+            bus_off_step=40,
+            detect_cycles=2,
+            quick=False,
+        ),
+        Case(
+            "controller_killed",
+            "kill -9, realtime, 2 processes",
+            DETECTED,
+            "the rig's winches brake on their watchdog within 50 ms + 1 tick of the last command; nothing "
+            "is named by a dead controller: the rig's watchdog_trips are the detection",
+            names=("watchdog",),
+            runner="two_process_kill",
+            clock="realtime",
+            detect_cycles=None,
+        ),
+    ]
     if full:
         return [replace(k, duration_s=max(k.duration_s, FULL_S)) if k.runner == "loop" else k for k in c]
     return [k for k in c if k.quick]
@@ -867,11 +1015,17 @@ And by the row's expectation:
 - **harmless or detected**: either of the above, whichever the draw or the intensity gives (each row
   says why both are right).
 
+A realtime trial that faults before its fault went in (the shared machine stalled it past a watchdog)
+says nothing about that fault: it is discarded, named in the report, and the row flown again, at most 3
+trials in all.
+
 A row marked **gap** is a known shortcoming: it is expected to fail the criteria above and the report
 says how to fix it; tests/test_reliability.py holds it as a strict xfail.
 """
 
 EXTRA_ERROR_M = 0.05  # a harmless fault's tracking error, at any step, above the fault-free run's
+
+
 def safe_bound_cycles(cfg: RigConfig, lc: LoopConfig, step_s: float) -> int:
     """The stop path's worst case: the ramp across the whole torque box at the rate limit, the hold
     cycles, the DISARM's cycle (56 cycles on the paper's rig)."""
@@ -949,6 +1103,7 @@ def evaluate(case: Case, run: Run, cfg: RigConfig, baseline: dict | None) -> dic
     rrd = read_rrd(run.rrd) if run.rrd else {}
     names = [f["name"] for f in s["faults"]]
     detected = bool(names)
+    first_detail = s["faults"][0]["detail"] if detected else None
     # The rig time of the SYNC whose answer the naming cycle read.
     t_fault = loop_time_to_rig(run, s["faults"][0]["t_s"], h) if detected else None
     inject = case.inject_s
@@ -1017,7 +1172,7 @@ def evaluate(case: Case, run: Run, cfg: RigConfig, baseline: dict | None) -> dic
     recovered = None
     if case.recover_s is not None and baseline is not None and baseline.get("key") == _flight_key(case):
         k0 = int(round(((case.inject_s or 0.0) + case.recover_s) / h))
-        tail = errors[k0:len(baseline["errors"])] - baseline["errors"][k0:len(errors)]
+        tail = errors[k0 : len(baseline["errors"])] - baseline["errors"][k0 : len(errors)]
         recovered = float(np.nanmax(tail)) if len(tail) and np.any(np.isfinite(tail)) else None
     if recovered is not None and recovered > EXTRA_ERROR_M:
         error_ok, error_text = False, f"not recovered: {recovered:.3f} m off the fault-free run"
@@ -1040,6 +1195,7 @@ def evaluate(case: Case, run: Run, cfg: RigConfig, baseline: dict | None) -> dic
         problems.append(
             f"expected harmless: faults {names}, steps {s['steps']}/{steps_expected}, {error_text} "
             f"(bound {case.max_error_m or EXTRA_ERROR_M} m)"
+            + (f"; first fault: {first_detail}" if detected else "")
         )
     elif case.expect == DETECTED and not detected_ok:
         problems.append(
@@ -1083,7 +1239,7 @@ def evaluate(case: Case, run: Run, cfg: RigConfig, baseline: dict | None) -> dic
         "fallbacks": s["solver_fallbacks"],
         "overruns": s["solve_overruns"],
         "deadline_misses": s["deadline_misses"],
-        "fault_detail": s["faults"][0]["detail"] if s["faults"] else None,
+        "fault_detail": first_detail,
         "after_drive_states": run.after.get("drive_states"),
         "wall_s": run.wall_s,
         "problems": problems,
@@ -1136,10 +1292,43 @@ def _flight_key(case: Case) -> tuple:
     return (case.spec, case.goal, case.clock, case.duration_s)
 
 
+# A realtime row is flown again, up to this many times in all, when its trial was disturbed before the fault
+# went in: see run_case.
+REALTIME_TRIALS = 3
+
+
 def run_case(case: Case, cfg: RigConfig, work: Path, baseline: dict | None = None) -> dict:
-    """Fly one case and evaluate it; the row of the table (a dict)."""
+    """Fly one case and evaluate it; the row of the table (a dict).
+
+    A realtime row's claim is about its fault. On this shared machine a realtime trial can also fault
+    before the injection (another job stalls the process past a winch's 50 ms watchdog): the loop then
+    rightly stops, but the trial says nothing about the injected fault, so it is discarded and the row
+    flown again, at most :data:`REALTIME_TRIALS` times in all. The discarded trials are named in the row
+    (``discarded_trials``); a fault at or after the injection is never retried."""
     if case.runner == "two_process_kill":
         return run_kill_case(case, cfg, work)
+    discarded: list[str] = []
+    while True:
+        row = _run_loop_case(case, cfg, work, baseline)
+        if case.clock != "realtime" or not _disturbed_before_injection(row):
+            break
+        discarded.append(
+            f"trial {len(discarded) + 1}: {row['detected'][0]} {-row['t_detect_ms']:.0f} ms before the "
+            f"injection ({row['fault_detail']})"
+        )
+        if len(discarded) == REALTIME_TRIALS:
+            row["problems"].append(f"every realtime trial was disturbed before the injection: {discarded}")
+            row["passed"] = False
+            break
+    row["discarded_trials"] = discarded
+    return row
+
+
+def _disturbed_before_injection(row: dict) -> bool:
+    return bool(row["detected"]) and row["t_detect_ms"] is not None and row["t_detect_ms"] < 0.0
+
+
+def _run_loop_case(case: Case, cfg: RigConfig, work: Path, baseline: dict | None) -> dict:
     name = re.sub(r"[^A-Za-z0-9]+", "-", case.key).strip("-")
     can_log, rrd = work / f"{name}.log", work / f"{name}.rrd"
     hook = None
@@ -1152,10 +1341,19 @@ def run_case(case: Case, cfg: RigConfig, work: Path, baseline: dict | None = Non
         hook, seed = _forged_disarm_hook(case.forged_disarm_step), 1
     with stderr_to(work / f"{name}.stderr"):
         run = fly_case(
-            cfg, case.spec, case.goal, case.duration_s, solver=case.solver,
-            solver_options=dict(case.solver_options), faults=case.faults, clock=case.clock, can_log=can_log,
-            rrd=rrd, hook=hook, noise_seed=seed,
-        )  # fmt: skip
+            cfg,
+            case.spec,
+            case.goal,
+            case.duration_s,
+            solver=case.solver,
+            solver_options=dict(case.solver_options),
+            faults=case.faults,
+            clock=case.clock,
+            can_log=can_log,
+            rrd=rrd,
+            hook=hook,
+            noise_seed=seed,
+        )
     row = evaluate(case, run, cfg, baseline)
     row["_errors"] = true_tracking_error(run, case.spec.step_s)
     if case.bus_off_step is not None and case.clock == "lockstep":
@@ -1213,16 +1411,22 @@ def reconnect_after_bus_off(cfg: RigConfig, case: Case) -> dict:
             n: nodes[n]["commands_applied"] - before[n]["commands_applied"] for n in nodes
         },
         "nmt_rejected_from_second": {
-            n: sum(1 for t, kind, text in nodes[n]["events"] if kind == "rejected" and nmt_id in text
-                   and t >= rs["sim_time_s"] - 1.0)
+            n: sum(
+                1
+                for t, kind, text in nodes[n]["events"]
+                if kind == "rejected" and nmt_id in text and t >= rs["sim_time_s"] - 1.0
+            )
             for n in nodes
-        },  # fmt: skip
+        },
         # DISARMs applied despite a counter error (fail-safe), from the second controller.
         "disarms_applied_despite_counter_from_second": {
-            n: [text.split(":")[0] for t, kind, text in nodes[n]["events"] if kind == "fail_safe"
-                and "DISARM" in text and t >= rs["sim_time_s"] - 1.0]
+            n: [
+                text.split(":")[0]
+                for t, kind, text in nodes[n]["events"]
+                if kind == "fail_safe" and "DISARM" in text and t >= rs["sim_time_s"] - 1.0
+            ]
             for n in nodes
-        },  # fmt: skip
+        },
         "rig_states_after": {n: v["state"] for n, v in nodes.items()},
     }
 
@@ -1302,8 +1506,13 @@ _QUIET = re.compile(r"no accepted TorqueCmd for ([0-9.]+) ms")
 
 
 def run_kill_case(case: Case, cfg: RigConfig, work: Path) -> dict:
-    row: dict[str, Any] = {"fault": case.fault, "level": case.level, "expect": case.expect, "why": case.why,
-                           "gap": case.gap}  # fmt: skip
+    row: dict[str, Any] = {
+        "fault": case.fault,
+        "level": case.level,
+        "expect": case.expect,
+        "why": case.why,
+        "gap": case.gap,
+    }
     reason = netns_unavailable()
     if reason:
         row.update(skipped=reason, passed=None, problems=[])
@@ -1315,8 +1524,12 @@ def run_kill_case(case: Case, cfg: RigConfig, work: Path) -> dict:
         d = work / f"kill-{attempt}"
         d.mkdir(parents=True, exist_ok=True)
         write_goal_csv(d / "goal.csv", RT_GOAL, 60.0, 0.05)
-        proc = subprocess.run(["unshare", "-n", "sh", "-c", NETNS_SETUP + "\n" + kill_script(d)],
-                              capture_output=True, text=True, timeout=180)  # fmt: skip
+        proc = subprocess.run(
+            ["unshare", "-n", "sh", "-c", NETNS_SETUP + "\n" + kill_script(d)],
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
         ctl_rc = (d / "ctl.rc").read_text().strip() if (d / "ctl.rc").exists() else None
         if ctl_rc == "137":
             break
@@ -1331,8 +1544,13 @@ def run_kill_case(case: Case, cfg: RigConfig, work: Path) -> dict:
     if rig is not None:
         trips = rig["watchdog_trips"]
         for node in rig["nodes"].values():
-            quiet += [float(m.group(1)) for _, kind, text in node["events"] if kind == "watchdog"
-                      for m in [_QUIET.search(text)] if m]  # fmt: skip
+            quiet += [
+                float(m.group(1))
+                for _, kind, text in node["events"]
+                if kind == "watchdog"
+                for m in [_QUIET.search(text)]
+                if m
+            ]
         armed = [n for n, v in rig["nodes"].items() if any("-> ARMED" in e[2] for e in v["events"])]
         if sorted(armed) != [str(n) for n in range(1, cfg.rig.n_winches + 1)]:
             problems.append(f"not every winch was armed before the kill: {armed}")
@@ -1399,8 +1617,13 @@ def _tail(path: Path, n: int = 400) -> str:
 # ---------------------------------------------------------------------------------------------------------
 
 
-def campaign(full: bool = False, only: list[str] | None = None, work: Path | None = None,
-             echo: Callable[[str], None] | None = print, cfg: RigConfig | None = None) -> dict:  # fmt: skip
+def campaign(
+    full: bool = False,
+    only: list[str] | None = None,
+    work: Path | None = None,
+    echo: Callable[[str], None] | None = print,
+    cfg: RigConfig | None = None,
+) -> dict:
     """Run the matrix; the JSON document (rows, criteria, machine, duration)."""
     cfg = cfg or RigConfig()
     todo = cases(full)
@@ -1432,8 +1655,11 @@ def campaign(full: bool = False, only: list[str] | None = None, work: Path | Non
         "rows": rows,
         "criteria": CRITERIA,
         "duration_s": time.perf_counter() - t0,
-        "machine": {"python": platform.python_version(), "platform": platform.platform(),
-                    "cpus": os.cpu_count()},  # fmt: skip
+        "machine": {
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+        },
         "date": time.strftime("%Y-%m-%d"),
     }
 
@@ -1499,8 +1725,11 @@ def markdown(doc: dict) -> str:
         "",
         "## Why each outcome is the right one",
         "",
-        *(f"- **{r['fault']} {r['level']}** ({r['expect']}): {r['why']}" + (f" — **gap**: {r['gap']}"
-          if r.get("gap") else "") for r in doc["rows"]),  # fmt: skip
+        *(
+            f"- **{r['fault']} {r['level']}** ({r['expect']}): {r['why']}"
+            + (f" — **gap**: {r['gap']}" if r.get("gap") else "")
+            for r in doc["rows"]
+        ),
         "",
         "## Pass criteria",
         "",
@@ -1508,6 +1737,10 @@ def markdown(doc: dict) -> str:
         "## Problems",
         "",
         *(f"- {r['fault']} {r['level']}: {p}" for r in doc["rows"] for p in r.get("problems", [])),
+        "",
+        "## Realtime trials discarded (disturbed before the injection, flown again)",
+        "",
+        *(f"- {r['fault']} {r['level']}: {t}" for r in doc["rows"] for t in r.get("discarded_trials", [])),
         "",
     ]
     return "\n".join(lines)
@@ -1547,8 +1780,19 @@ def _json(v: Any) -> Any:
     return str(v)
 
 
-__all__ = ["BusTap", "Case", "NoiseNode", "WinchTrace", "campaign", "cases", "fly_case", "main",
-           "read_can_log", "read_rrd", "run_case"]  # fmt: skip
+__all__ = [
+    "BusTap",
+    "Case",
+    "NoiseNode",
+    "WinchTrace",
+    "campaign",
+    "cases",
+    "fly_case",
+    "main",
+    "read_can_log",
+    "read_rrd",
+    "run_case",
+]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -151,8 +151,9 @@ class Soak:
             self._seg_start = {"name": seg.name, "from_cycle": j, "garbage": seg.garbage, **self._counts()}
         seg_garbage = self._seg_start["garbage"] if self._seg_start else 0
         if seg_garbage and noise is not None:
-            noise.garbage(k, seg_garbage, ("unknown_id", "extended", "bad_dlc", "bad_crc", "replay"),
-                          range(1, 301))  # fmt: skip
+            noise.garbage(
+                k, seg_garbage, ("unknown_id", "extended", "bad_dlc", "bad_crc", "replay"), range(1, 301)
+            )
         if j % self.sample_every == 0:
             # The telemetry queue holds up to a second of cycles (~1.5 kB each) in a varying amount:
             # measured drained, so its filling is not read as growth. Its own time is not the loop's.
@@ -160,8 +161,12 @@ class Soak:
             self.loop.sink.flush()
             self._t_last += time.perf_counter() - t_flush
             now = time.perf_counter()
-            sample = {"cycle": j, "rss": rss_bytes(), "wall_s": now - self._t_last,
-                      "segment": self._seg_start["name"] if self._seg_start else None}  # fmt: skip
+            sample = {
+                "cycle": j,
+                "rss": rss_bytes(),
+                "wall_s": now - self._t_last,
+                "segment": self._seg_start["name"] if self._seg_start else None,
+            }
             if self.use_tracemalloc:
                 sample["traced"] = product_heap_bytes()
             self.samples.append(sample)
@@ -293,8 +298,16 @@ def check_can_log(path: Path, cfg: RigConfig) -> dict:
     }
 
 
-def soak(cycles: int, controller: str, segment: int, work: Path, use_tracemalloc: bool,
-         sample_every: int = 1000, echo=print, telemetry: bool = True) -> dict:  # fmt: skip
+def soak(
+    cycles: int,
+    controller: str,
+    segment: int,
+    work: Path,
+    use_tracemalloc: bool,
+    sample_every: int = 1000,
+    echo=print,
+    telemetry: bool = True,
+) -> dict:
     """Fly ``cycles`` cycles; the result document (numbers, samples, segments, ``checks``)."""
     cfg = RigConfig()
     duration_s = cycles * h
@@ -316,9 +329,20 @@ def soak(cycles: int, controller: str, segment: int, work: Path, use_tracemalloc
     t0 = time.perf_counter()
     rss0 = rss_bytes()
     run = fc.fly_case(
-        cfg, fc.FAST, FigureEight(), duration_s, solver=controller, can_log=can_log, rrd=rrd, hook=hook,
-        noise_seed=21, trace=False, settle_cycles=SETTLE, on_built=built, sim=SIM,
-    )  # fmt: skip
+        cfg,
+        fc.FAST,
+        FigureEight(),
+        duration_s,
+        solver=controller,
+        can_log=can_log,
+        rrd=rrd,
+        hook=hook,
+        noise_seed=21,
+        trace=False,
+        settle_cycles=SETTLE,
+        on_built=built,
+        sim=SIM,
+    )
     wall = time.perf_counter() - t0
     s.finish(run.summary["steps"])
     heap = {}
@@ -378,8 +402,10 @@ def soak(cycles: int, controller: str, segment: int, work: Path, use_tracemalloc
         "can_log": log,
         "can_log_complete": log["frames"] == run.after.get("frames_logged"),
         "rrd": {"readable": rec["readable"], "cycles": rec["cycles"], "error": rec["error"]},
-        "telemetry": {k: telemetry.get(k) for k in ("cycles_enqueued", "cycles_logged", "cycles_dropped",
-                                                    "cycles_lost", "events_dropped")},  # fmt: skip
+        "telemetry": {
+            k: telemetry.get(k)
+            for k in ("cycles_enqueued", "cycles_logged", "cycles_dropped", "cycles_lost", "events_dropped")
+        },
         "frames": summary["frames"],
         "rig_frames": rs["frames"],
         "watchdog_trips": len(rs["watchdog_trips"]),
@@ -388,8 +414,11 @@ def soak(cycles: int, controller: str, segment: int, work: Path, use_tracemalloc
         "rms_position_error_m": summary["rms_position_error_m"],
         "solve_ms": summary["solve_ms"],
         "solver_fallbacks": summary["solver_fallbacks"],
-        "machine": {"python": platform.python_version(), "platform": platform.platform(),
-                    "cpus": os.cpu_count()},  # fmt: skip
+        "machine": {
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+        },
         "date": time.strftime("%Y-%m-%d"),
     }
     result["checks"] = verdicts(result)
@@ -407,18 +436,22 @@ def verdicts(r: dict) -> dict:
         # With tracemalloc on, RSS carries its per-block overhead: judged on the traced heap instead.
         "memory_flat": (m["traced_slope"] if r["tracemalloc"] else m["rss_slope"]) <= FLAT_B_PER_CYCLE,
         "no_slowdown": None if ratio is None else ratio <= 1.25,
-        "counters_clean": log["sync_count_breaks"] == 0 and log["alive_counter_breaks"] == 0
+        "counters_clean": log["sync_count_breaks"] == 0
+        and log["alive_counter_breaks"] == 0
         and all(not g["controller_rejected"] and not g["rig_rejected"] for g in clean),
         # Every SYNC the controller sent (its CAN log: the loop's cycles, its stop path's reads and the
         # observation window's) moved the rig by exactly one period, and nothing else did.
         "no_clock_drift": abs(r["clock"]["rig_drift_from_syncs_s"]) < 1e-9
         and r["clock"]["rig_syncs"] == log["syncs"],
-        "bus_torques_within_limits": log["torque_out_of_box"] == 0 and log["torque_out_of_rate"] == 0
+        "bus_torques_within_limits": log["torque_out_of_box"] == 0
+        and log["torque_out_of_rate"] == 0
         and log["undecodable"] == 0,
         "can_log_complete": r["can_log_complete"],
-        "rrd_complete": r["rrd"]["readable"] is not False and r["rrd"]["cycles"] in (None, r["cycles"])
-        and not r["telemetry"]["cycles_dropped"] and not r["telemetry"]["cycles_lost"],
-    }  # fmt: skip
+        "rrd_complete": r["rrd"]["readable"] is not False
+        and r["rrd"]["cycles"] in (None, r["cycles"])
+        and not r["telemetry"]["cycles_dropped"]
+        and not r["telemetry"]["cycles_lost"],
+    }
 
 
 def markdown(r: dict, figure: str | None) -> str:
@@ -465,19 +498,26 @@ def markdown(r: dict, figure: str | None) -> str:
     ]
     seen: dict[str, dict] = {}
     for g in r["segments"]:
-        agg = seen.setdefault(g["name"], {"n": 0, "cycles": 0, "c": collections.Counter(),
-                                          "r": collections.Counter()})  # fmt: skip
+        agg = seen.setdefault(
+            g["name"], {"n": 0, "cycles": 0, "c": collections.Counter(), "r": collections.Counter()}
+        )
         agg["n"] += 1
         agg["cycles"] += g["cycles"][1] - g["cycles"][0]
         agg["c"].update(g["controller_rejected"])
         agg["r"].update(g["rig_rejected"])
     for name, agg in seen.items():
-        lines.append(f"| {agg['cycles']} ({agg['n']} segments) | {name} | {dict(agg['c']) or 0} | "
-                     f"{dict(agg['r']) or 0} |")  # fmt: skip
+        lines.append(
+            f"| {agg['cycles']} ({agg['n']} segments) | {name} | {dict(agg['c']) or 0} | "
+            f"{dict(agg['r']) or 0} |"
+        )
     if r["heap"]:
         hp = r["heap"]
-        lines += ["", f"Python heap growth from cycle {hp['from_cycle']} to {hp['to_cycle']} (tracemalloc, "
-                  f"by the file that allocated): total {hp['total_growth'] / 1024:.0f} KiB", ""]  # fmt: skip
+        lines += [
+            "",
+            f"Python heap growth from cycle {hp['from_cycle']} to {hp['to_cycle']} (tracemalloc, "
+            f"by the file that allocated): total {hp['total_growth'] / 1024:.0f} KiB",
+            "",
+        ]
         lines += [f"- `{f}`: {b / 1024:+.0f} KiB" for f, b in hp["growth_by_file"].items()]
     if figure:
         lines += ["", f"![]({figure})"]
@@ -521,11 +561,19 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="1 600 cycles with the hold controller (CI)")
     p.add_argument("--cycles", type=int, default=None, help="cycles to fly (default 100 000; quick 1 600)")
-    p.add_argument("--controller", choices=["rti", "ipopt", "hold"], default=None,
-                   help="rti (default), ipopt, or hold (quick's default)")  # fmt: skip
+    p.add_argument(
+        "--controller",
+        choices=["rti", "ipopt", "hold"],
+        default=None,
+        help="rti (default), ipopt, or hold (quick's default)",
+    )
     p.add_argument("--segment", type=int, default=None, help="cycles per fault segment (2000; quick 200)")
-    p.add_argument("--tracemalloc", action=argparse.BooleanOptionalAction, default=None,
-                   help="heap growth by file (default: on in --quick; it slows the loop)")  # fmt: skip
+    p.add_argument(
+        "--tracemalloc",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="heap growth by file (default: on in --quick; it slows the loop)",
+    )
     p.add_argument("--out", type=Path, default=None, help="write soak-MODE.json, .md and .png here")
     p.add_argument("--keep", type=Path, default=None, help="keep the CAN log and .rrd in this directory")
     p.add_argument("--no-rrd", action="store_true", help="no telemetry (to tell its memory from the rest)")
@@ -547,8 +595,15 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="cdpr-soak-") as tmp:
         work = args.keep or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
-        r = soak(cycles, controller, segment, work, use_tm, sample_every=100 if cycles < 10_000 else 1000,
-                 telemetry=not args.no_rrd)  # fmt: skip
+        r = soak(
+            cycles,
+            controller,
+            segment,
+            work,
+            use_tm,
+            sample_every=100 if cycles < 10_000 else 1000,
+            telemetry=not args.no_rrd,
+        )
     figure = None
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
