@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import collections
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,6 +21,10 @@ import numpy as np
 
 import firmware_protocol as fp
 from cdpr_hil.config import RigConfig
+
+# Frames taken from the queue after the feedback deadline, at most (a rig's 4 answers and its heartbeats
+# fit many times over).
+_DRAIN_MAX_FRAMES = 64
 
 
 @dataclass
@@ -30,7 +35,7 @@ class Feedback:
     position_counts: dict[int, int] = field(default_factory=dict)
     velocity_counts_per_s: dict[int, float] = field(default_factory=dict)
     missing: tuple[int, ...] = ()
-    last_frame_s: float = float("nan")  # monotonic time the last feedback frame arrived
+    last_frame_s: float = float("nan")  # monotonic time the last feedback frame reached this host
     sync_sent_s: float = float("nan")  # monotonic time the SYNC went out
 
     @property
@@ -75,6 +80,8 @@ class CanWinches:
         self._rx = fp.Receiver(max_delta=4)
         self._sync_count = 0
         self._last_sync_sent: int | None = None  # its count mod FEEDBACK_SYNC_COUNT_MODULUS
+        self._sync_sent_s = float("nan")  # monotonic time of the last SYNC
+        self._wall_minus_monotonic = time.time() - time.monotonic()  # to read receive timestamps
         self._feedback_last: dict[int, int] = {}  # node -> SyncCount of its last frame taken
         self._feedback_ids = {fp.frame_id(fp.FrameKind.ENCODER_FEEDBACK, node) for node in self.nodes}
         self._our_ids = {
@@ -156,7 +163,9 @@ class CanWinches:
             assert fb is not None
             fb.position_counts[msg.node] = msg.position_counts
             fb.velocity_counts_per_s[msg.node] = msg.velocity_counts_per_s
-            fb.last_frame_s = now
+            arrived = self._arrival_s(frame, now)
+            if not arrived <= fb.last_frame_s:  # the first frame (NaN before it) or a later one
+                fb.last_frame_s = arrived
         elif isinstance(msg, fp.Status):
             h = self.health[msg.node]
             if msg.state == fp.DriveState.BOOT:
@@ -167,6 +176,14 @@ class CanWinches:
             h.measured_torque_nm = msg.torque_nm
         elif isinstance(msg, fp.Emergency):
             self.emergencies.append(msg)
+
+    def _arrival_s(self, frame: can.Message, now: float) -> float:
+        """When ``frame`` reached this host, on the monotonic clock: its receive timestamp (the kernel's on
+        SocketCAN and udp_multicast, the sender's on the virtual bus: wall-clock seconds) where that lies
+        between the SYNC it answers and now; else now (no timestamp, or a device clock of its own)."""
+        arrived = frame.timestamp - self._wall_minus_monotonic
+        # 1 ms of slack for the two clocks' readings, taken one after the other.
+        return arrived if self._sync_sent_s - 1e-3 <= arrived <= now else now
 
     def _check_feedback(self, msg: fp.EncoderFeedback, want_sync: int | None, fb: Feedback | None) -> bool:
         """True if ``msg`` answers the SYNC just sent (``want_sync``, while ``fb`` collects it), False for a
@@ -185,20 +202,34 @@ class CanWinches:
         self._feedback_last[msg.node] = count
         return fb is not None and want_sync is not None and count == want_sync % modulus
 
-    def read(self, timeout_s: float) -> Feedback:
-        """Send SYNC and collect every winch's feedback for it, until all answered or ``timeout_s``."""
+    def read(self, timeout_s: float, meanwhile: Callable[[], object] | None = None) -> Feedback:
+        """Send SYNC and collect every winch's feedback for it, until all answered or ``timeout_s``.
+
+        ``meanwhile`` runs once the SYNC is out, before the answers are collected (the controller's
+        preparation: the winches answer while it runs); its time counts against ``timeout_s``. A frame's
+        arrival is its receive timestamp where it has a usable one, so work done meanwhile, or a stall of
+        this process, is not mistaken for the winches' answer time or left out of the feedback latency.
+        """
         count = self._sync_count
         self._sync_count = (count + 1) % fp.SYNC_COUNT_MODULUS
         self._send(fp.Sync(count=count))
         sent = time.monotonic()
+        self._wall_minus_monotonic = time.time() - sent
         self._last_sync_sent = count % fp.FEEDBACK_SYNC_COUNT_MODULUS
+        self._sync_sent_s = sent
         fb = Feedback(sync_count=count, sync_sent_s=sent)
         deadline = sent + timeout_s
-        while len(fb.position_counts) < len(self.nodes):
+        if meanwhile is not None:
+            meanwhile()
+        # Past the deadline, what is already waiting is still taken (it came while this process was busy
+        # or stalled: carrying a winch's old reading instead would be worse); only the waiting ends there.
+        # Bounded, so that a flood of frames cannot hold the cycle.
+        past_deadline = 0
+        while len(fb.position_counts) < len(self.nodes) and past_deadline < _DRAIN_MAX_FRAMES:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                break
-            frame = self.bus.recv(timeout=remaining)
+                past_deadline += 1
+            frame = self.bus.recv(timeout=max(remaining, 0.0))
             if frame is None:
                 break
             self._handle(frame, count, fb)

@@ -321,6 +321,7 @@ class HilLoop:
         self._drive_states: tuple = ()
         self._armed = False
         self._prepare_next = getattr(controller.backend, "prepare_next", None)
+        self._next_step_prepared = False
 
     # ------------------------------------------------------------------------------------------ helpers
 
@@ -364,8 +365,15 @@ class HilLoop:
             time.sleep(0)  # spins without holding the interpreter lock from the rig/telemetry threads
         self._next_deadline += self.h
 
+    def _prepare(self) -> None:
+        """Split RTI's preparation for the coming step (linearise at the shifted plan, fill the QP), once:
+        it needs the last plan, not the measurement, so it runs while the winches answer the SYNC."""
+        if self._prepare_next is not None and not self._next_step_prepared:
+            self._prepare_next()
+        self._next_step_prepared = True
+
     def _read_estimate(self) -> tuple[np.ndarray, Feedback]:
-        fb = self.winches.read(self._timeout)
+        fb = self.winches.read(self._timeout, meanwhile=self._prepare)
         drive_states = tuple(self.winches.states().values())
         if drive_states != self._drive_states:
             self._drive_states = drive_states
@@ -495,10 +503,10 @@ class HilLoop:
         winches are disarmed meanwhile, so a slow solve here trips nothing."""
         c = self.controller
         c.step(0.0, state, self.torque)
-        if self._prepare_next is not None:
-            # The first armed step's linearisation too: its guess is this plan shifted once, as after
-            # any step, and the preparation's own first call is not paid inside an armed cycle.
-            self._prepare_next()
+        # The first armed step's linearisation too: its guess is this plan shifted once, as after any
+        # step, and the preparation's own first call is not paid inside an armed cycle.
+        self._next_step_prepared = False
+        self._prepare()
         c.steps = c.failures = c.fallbacks = 0
         # What the winches sent meanwhile (heartbeats) is handled now, not inside the next deadline.
         self.winches.poll(0.0)
@@ -523,12 +531,9 @@ class HilLoop:
             if self.lc.clock == "realtime" and cmd.solve_s > self.lc.solve_budget_fraction * self.h:
                 self.overruns += 1
             consecutive = consecutive + 1 if fallback else 0
+            self._next_step_prepared = False  # the next read prepares from this step's plan
             sent = self._write(cmd.torque_nm, state)
             latency = time.monotonic() - fb.last_frame_s if math.isfinite(fb.last_frame_s) else float("nan")
-            # Split RTI: linearise for the next step now that the command is out, not while the next
-            # measurement waits.
-            if self._prepare_next is not None:
-                self._prepare_next()
             jerk = model.jerk(self.cfg, state[:3], state[3:], cmd.torque_nm, cmd.torque_rate_nmps)
             goal = self.controller.goal.position(t_s)
             self.stats.add(

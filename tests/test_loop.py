@@ -82,6 +82,72 @@ def test_every_armed_step_finds_its_linearisation_prepared(cfg: RigConfig, monke
     assert prepared_here == [True] + [False] * 10  # the warm-up prepares itself, the armed steps do not
 
 
+def test_the_preparation_runs_while_the_winches_answer(cfg: RigConfig, monkeypatch) -> None:
+    """Split RTI as the canonical scheme times it: each armed step's preparation runs once, after its
+    SYNC went out and before the answers are collected; the warm-up prepares the first armed step."""
+    from cdpr_hil import hardware, rti
+
+    events: list[str] = []
+    read, prepare, solve = hardware.CanWinches.read, rti.RtiBackend.prepare_next, rti.RtiBackend.solve
+
+    def read_spy(self, timeout_s, meanwhile=None):
+        def during():
+            events.append("sync out")
+            if meanwhile is not None:
+                meanwhile()
+
+        fb = read(self, timeout_s, during)
+        events.append("answers in")
+        return fb
+
+    def prepare_spy(self, *args, **kwargs):
+        events.append("prepare")
+        return prepare(self, *args, **kwargs)
+
+    def solve_spy(self, *args, **kwargs):
+        events.append("solve")
+        return solve(self, *args, **kwargs)
+
+    monkeypatch.setattr(hardware.CanWinches, "read", read_spy)
+    monkeypatch.setattr(rti.RtiBackend, "prepare_next", prepare_spy)
+    monkeypatch.setattr(rti.RtiBackend, "solve", solve_spy)
+    s = fly(cfg, FAST, FigureEight(), 0.1, RunOptions(solver="rti", signals=False))
+    assert s["faults"] == [] and s["steps"] == 10
+    warm_up = events.index("solve")
+    assert events[warm_up : warm_up + 2] == ["solve", "prepare"]
+    armed = events[warm_up + 2 :]
+    first = armed.index("solve")
+    assert armed[first - 2 : first + 1] == ["sync out", "answers in", "solve"]  # prepared by the warm-up
+    steps = "".join({"sync out": "S", "prepare": "P", "answers in": "A", "solve": "Q"}[e] for e in armed)
+    # every later armed step: SYNC, its preparation, the answers, the feedback solve
+    assert steps[steps.index("Q") + 1 :].count("SPAQ") == 9
+
+
+def test_feedback_arrival_is_the_frames_receive_time(cfg: RigConfig) -> None:
+    """Work done while the winches answer (the preparation), or a stall of the controller, is not taken
+    for the winches' answer time: a frame's arrival is its receive timestamp."""
+    import time
+
+    from cdpr_hil.hardware import CanWinches
+    from cdpr_hil.rig_sim import VirtualRig
+
+    channel = f"arrival-{id(cfg)}"
+    rig_bus = can.Bus(interface="virtual", channel=channel)
+    ctl_bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        with VirtualRig(cfg, rig_bus, clock="lockstep", period_s=0.01):
+            winches = CanWinches(cfg, ctl_bus)
+            winches.poll(0.05)
+            fb = winches.read(1.0, meanwhile=lambda: time.sleep(0.05))
+            handled = time.monotonic()
+            assert not fb.missing
+            # answered within a few ms of the SYNC (the rig's thread), 50 ms before this side read it
+            assert 0.0 < fb.answer_s < 0.03 and handled - fb.last_frame_s > 0.02
+    finally:
+        ctl_bus.shutdown()
+        rig_bus.shutdown()
+
+
 @pytest.mark.parametrize(
     ("faults", "name"),
     [
