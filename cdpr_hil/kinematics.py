@@ -39,7 +39,7 @@ def velocity_from_rates(winches_m: np.ndarray, position_m: np.ndarray, rates_mps
     # ∂L/∂x = −U: the normal equations UᵀU v = −Uᵀ L̇; SVD only where they are singular (the payload in
     # the winches' plane), where the pseudo-inverse's minimum-norm answer is the one wanted.
     a, b = _normal_equations(units, (-rates).tolist())
-    v = _solve_spd3(a, b, 0.0)
+    v = solve_spd3(a, b, 0.0)
     if v is None:
         return np.linalg.pinv(length_jacobian(w, position_m)) @ rates
     return np.array(v)
@@ -94,7 +94,7 @@ def _normal_equations(
     return (a11, a12, a13, a22, a23, a33), (b1, b2, b3)
 
 
-def _solve_spd3(
+def solve_spd3(
     a: tuple[float, ...], b: tuple[float, float, float], damping: float
 ) -> tuple[float, float, float] | None:
     """(A + damping·(diag A + 10⁻¹²)) x = b for symmetric positive-definite A by its adjugate; None if
@@ -154,7 +154,7 @@ def forward_kinematics(
     it = 0
     for it in range(1, max_iterations + 1):  # noqa: B007 - the count is reported
         # J = −U, so JᵀJ = UᵀU and the Gauss–Newton step −(JᵀJ)⁻¹Jᵀr = (UᵀU)⁻¹Uᵀr
-        step = _solve_spd3(*_normal_equations(unit, r), lam)
+        step = solve_spd3(*_normal_equations(unit, r), lam)
         if step is not None:
             x_new = [xi + si for xi, si in zip(x, step, strict=True)]
             r_new, unit_new, cost_new = residuals(x_new)

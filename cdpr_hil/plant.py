@@ -49,11 +49,13 @@ substeps of at most ``max_substep_s``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from cdpr_hil.config import ConfigError, RigConfig
+from cdpr_hil.kinematics import solve_spd3
 from cdpr_hil.model import static_tension_distribution
 
 
@@ -144,11 +146,11 @@ class Plant:
         n = cfg.rig.n_winches
         self.n = n
         self._w = cfg.rig.winches_array
+        self._w_list = [tuple(w) for w in self._w.tolist()]
         self._m = cfg.rig.mass_kg
         self._r = cfg.rig.winch_radius_m
         self._g = np.array([0.0, 0.0, cfg.rig.mass_kg * cfg.rig.gravity_mps2])
         self._j = cfg.winch.inertia_kgm2 / self._r**2
-        self._m_eye = self._m * np.eye(3)
         self._visc = cfg.winch.viscous_nms / self._r**2
         self._coul = cfg.winch.coulomb_nm / self._r
         self._k = self.pcfg.brake_stiffness_npm
@@ -180,10 +182,12 @@ class Plant:
     def braked(self) -> np.ndarray:
         return self._modes.braked.copy()
 
-    def set_brakes(self, braked: np.ndarray) -> None:
+    def set_brakes(self, braked: Sequence[bool] | np.ndarray) -> None:
         """Engage or release each drum's brake; an engaging brake locks its drum where it is now."""
-        braked = np.asarray(braked, dtype=bool)
         modes = self._modes
+        if [bool(b) for b in braked] == modes.braked.tolist():
+            return  # nothing changes (the rig asks at every frame)
+        braked = np.asarray(braked, dtype=bool)
         engage = braked & ~modes.braked
         release = ~braked & modes.braked
         if not (engage.any() or release.any()):
@@ -210,66 +214,124 @@ class Plant:
     # ----------------------------------------------------------------------------------------------------
     # dynamics
 
-    def _friction_n(self, rate_mps: np.ndarray) -> np.ndarray:
-        """Drum friction seen at the cable (N), opposing the drum's motion."""
-        return self._visc * rate_mps + self._coul * np.tanh(rate_mps / self.pcfg.coulomb_speed_mps)
-
     def _evaluate(
         self, z: np.ndarray, torque_nm: np.ndarray, force_n: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(ż, tensions, slack mask) with the modes held."""
+        """(ż, tensions, slack mask) with the modes held.
+
+        In plain floats, cable by cable: with four cables numpy's per-call overhead was most of the cost
+        (30 µs a call, four calls an RK4 substep, a substep at every frame the realtime rig takes in)."""
         n, modes = self.n, self._modes
-        p, v = z[:3], z[3:6]
-        ldr = z[6 + n :]
-        geo = _geometry(self._w, p, v)
-        driven = ~modes.braked
-        drive = torque_nm / self._r
-        friction = self._friction_n(geo.rate_mps)
-
-        # Braked drums: the one-sided spring (zero where slack or not braked).
-        stretch = geo.length_m - modes.slip_m - modes.lock_m
-        taut_braked = modes.braked & (stretch > 0.0)
-        spring = np.maximum(self._k * stretch + self._c * geo.rate_mps, 0.0)
-        tension = np.where(taut_braked, spring, 0.0)
-        if self._j == 0.0:
-            coupled = np.zeros(n, dtype=bool)
-            tension = np.where(driven, np.maximum(drive + friction, 0.0), tension)
-        else:
-            coupled = driven & ~modes.free
-
-        force = geo.unit.T @ tension - self._g + force_n
-        accel = force / self._m
-        if coupled.any():
+        px, py, pz, vx, vy, vz = z[:6].tolist()
+        ldr = z[6 + n :].tolist()
+        braked = modes.braked.tolist()
+        free = modes.free.tolist()
+        slip = modes.slip_m.tolist()
+        lock = modes.lock_m.tolist()
+        drive = (torque_nm / self._r).tolist()
+        j, k, c = self._j, self._k, self._c
+        vv = vx * vx + vy * vy + vz * vz
+        units: list[tuple[float, float, float]] = []
+        kappa, friction, tension = [0.0] * n, [0.0] * n, [0.0] * n
+        taut_braked, coupled = [False] * n, [False] * n
+        fx, fy, fz = force_n.tolist()
+        fz -= self._g[2]
+        for i, (wx, wy, wz) in enumerate(self._w_list):
+            dx, dy, dz = wx - px, wy - py, wz - pz
+            length = math.sqrt(dx * dx + dy * dy + dz * dz) or math.nan  # NaN, not a ZeroDivisionError
+            ux, uy, uz = dx / length, dy / length, dz / length
+            uv = ux * vx + uy * vy + uz * vz
+            rate = -uv
+            units.append((ux, uy, uz))
+            kappa[i] = (vv - uv * uv) / length
+            friction[i] = self._friction_n(rate)
+            if braked[i]:
+                # the one-sided spring of a braked drum (zero where slack)
+                stretch = length - slip[i] - lock[i]
+                if stretch > 0.0:
+                    taut_braked[i] = True
+                    tension[i] = max(k * stretch + c * rate, 0.0)
+            elif j == 0.0:
+                tension[i] = max(drive[i] + friction[i], 0.0)
+            else:
+                coupled[i] = not free[i]
+            fx += ux * tension[i]
+            fy += uy * tension[i]
+            fz += uz * tension[i]
+        m = self._m
+        ax, ay, az = fx / m, fy / m, fz / m
+        if any(coupled):
             # The coupled drum/payload system; a cable whose tension comes out negative goes slack (the
             # most negative first) and the system is solved again.
-            base = drive + self._j * geo.kappa_mps2 + friction
+            base = [drive[i] + j * kappa[i] + friction[i] for i in range(n)]
             while True:
-                u = geo.unit[coupled]
-                mass = self._m_eye + self._j * (u.T @ u)
-                accel = np.linalg.solve(mass, force + u.T @ base[coupled])
-                t = base[coupled] - self._j * (u @ accel)
-                if t.min() >= 0.0:
-                    tension[coupled] = t
+                a11 = a22 = a33 = m
+                a12 = a13 = a23 = 0.0
+                bx, by, bz = fx, fy, fz
+                for i in range(n):
+                    if coupled[i]:
+                        ux, uy, uz = units[i]
+                        a11 += j * ux * ux
+                        a12 += j * ux * uy
+                        a13 += j * ux * uz
+                        a22 += j * uy * uy
+                        a23 += j * uy * uz
+                        a33 += j * uz * uz
+                        bx += ux * base[i]
+                        by += uy * base[i]
+                        bz += uz * base[i]
+                solved = solve_spd3((a11, a12, a13, a22, a23, a33), (bx, by, bz), 0.0)
+                assert solved is not None  # m I + j Σ u uᵀ with m > 0 is never singular
+                ax, ay, az = solved
+                t = {i: base[i] - j * (units[i][0] * ax + units[i][1] * ay + units[i][2] * az)
+                     for i in range(n) if coupled[i]}  # fmt: skip
+                worst = min(t, key=t.__getitem__)
+                if t[worst] >= 0.0:
+                    for i, ti in t.items():
+                        tension[i] = ti
                     break
-                coupled[np.flatnonzero(coupled)[int(np.argmin(t))]] = False
-                if not coupled.any():
-                    accel = force / self._m
+                coupled[worst] = False
+                if not any(coupled):
+                    ax, ay, az = fx / m, fy / m, fz / m
                     break
+        drum_accel = [0.0] * n
+        slack = [False] * n
+        for i in range(n):
+            driven = not braked[i]
+            follows = taut_braked[i] or (driven and (coupled[i] or j == 0.0))
+            if follows:
+                ux, uy, uz = units[i]
+                drum_accel[i] = kappa[i] - (ux * ax + uy * ay + uz * az)
+            elif driven and j > 0.0:  # a slack driven drum spins on its own
+                drum_accel[i] = -(drive[i] + self._friction_n(ldr[i])) / j
+            slack[i] = not (taut_braked[i] or coupled[i] or (driven and tension[i] > 0.0))
+        dz = np.array([vx, vy, vz, ax, ay, az, *ldr, *drum_accel])
+        return dz, np.array(tension), np.array(slack)
 
-        cable_accel = geo.kappa_mps2 - geo.unit @ accel
-        follows = taut_braked | (driven & coupled) if self._j > 0.0 else taut_braked | driven
-        drum_accel = np.where(follows, cable_accel, 0.0)
-        if self._j > 0.0:
-            spinning = driven & ~coupled
-            if spinning.any():
-                drum_accel[spinning] = -(drive[spinning] + self._friction_n(ldr)[spinning]) / self._j
-        dz = np.concatenate([v, accel, ldr, drum_accel])
-        slack = ~(taut_braked | coupled | (driven & (tension > 0.0)))
-        return dz, tension, slack
+    def _friction_n(self, rate_mps: float) -> float:
+        """Drum friction seen at the cable (N), opposing the drum's motion."""
+        out = self._visc * rate_mps
+        if self._coul:
+            out += self._coul * math.tanh(rate_mps / self.pcfg.coulomb_speed_mps)
+        return out
 
     def _project(self, torque_nm: np.ndarray, force_n: np.ndarray) -> None:
         """Put the drums back on their constraints after a step (or a mode change)."""
         n, modes, z = self.n, self._modes, self._z
+        if self._j == 0.0:
+            # Massless drums follow their cables, braked ones their lock where the cable is slack: in
+            # floats, as :meth:`_evaluate` (this runs after every substep).
+            px, py, pz, vx, vy, vz = z[:6].tolist()
+            braked, slip, lock = modes.braked.tolist(), modes.slip_m.tolist(), modes.lock_m.tolist()
+            for i, (wx, wy, wz) in enumerate(self._w_list):
+                dx, dy, dz = wx - px, wy - py, wz - pz
+                length = math.sqrt(dx * dx + dy * dy + dz * dz) or math.nan
+                cable = length - slip[i]
+                if braked[i] and not cable > lock[i]:
+                    z[6 + i], z[6 + n + i] = lock[i], 0.0
+                else:
+                    z[6 + i], z[6 + n + i] = cable, -(dx * vx + dy * vy + dz * vz) / length
+            return
         geo = _geometry(self._w, z[:3], z[3:6])
         ld, ldr = z[6 : 6 + n], z[6 + n :]
         cable = geo.length_m - modes.slip_m
@@ -278,10 +340,6 @@ class Plant:
         ld[braked] = np.where(taut_braked[braked], cable[braked], modes.lock_m[braked])
         ldr[braked] = np.where(taut_braked[braked], geo.rate_mps[braked], 0.0)
         driven = ~braked
-        if self._j == 0.0:
-            ld[driven] = cable[driven]
-            ldr[driven] = geo.rate_mps[driven]
-            return
         # Slack drums whose cable is tight again: inelastic impulse between drum and payload.
         for i in np.flatnonzero(driven & modes.free & (ld <= cable)):
             coupled = driven & ~modes.free
@@ -329,15 +387,16 @@ class Plant:
     def _accept(self, z_old: np.ndarray, z_new: np.ndarray) -> bool:
         """Contacts and faults after a substep; False when the plant had to halt."""
         p = z_new[:3]
-        if not np.all(np.isfinite(z_new)):
+        if not all(map(math.isfinite, z_new.tolist())):
             self._halt("diverged", "the state is no longer finite", z_old)
             return False
         if p[2] >= self.ceiling_z_m:
             self._halt("above_winches", f"z = {p[2]:.4f} m >= the winches' {self.ceiling_z_m:.4f} m", z_new)
             return False
-        lengths = np.linalg.norm(self._w - p, axis=1)
-        if lengths.min() < self.pcfg.min_cable_m:
-            i = int(np.argmin(lengths))
+        px, py, pz = p.tolist()
+        lengths = [math.dist(w, (px, py, pz)) for w in self._w_list]
+        if min(lengths) < self.pcfg.min_cable_m:
+            i = lengths.index(min(lengths))
             self._halt("at_winch", f"{lengths[i] * 1e3:.2f} mm from winch {i + 1}", z_new)
             return False
         if p[2] < self.floor_z_m:

@@ -489,7 +489,7 @@ class VirtualRig:
             self._event("injected", "silent_node", f"node {f.silent_node.node} stopped transmitting")
 
     def _sync_brakes(self) -> None:
-        self.plant.set_brakes(np.array([self.firmware[n].brake_engaged for n in self.nodes]))
+        self.plant.set_brakes([self.firmware[n].brake_engaged for n in self.nodes])
 
     def _integrate_to(self, t_ns: int) -> None:
         if t_ns <= self._now_ns:
