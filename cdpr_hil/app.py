@@ -12,7 +12,7 @@ import can
 from cdpr_hil.config import RigConfig
 from cdpr_hil.goals import Goal
 from cdpr_hil.hardware import CanWinches
-from cdpr_hil.loop import HilLoop, LoopConfig, install_signal_handlers
+from cdpr_hil.loop import HilLoop, LoopConfig, flight_config, install_signal_handlers
 from cdpr_hil.nmpc import NmpcController, make_backend
 from cdpr_hil.ocp import Ocp, OcpSpec
 from cdpr_hil.rig_sim import FaultConfig, VirtualRig, open_bus
@@ -41,7 +41,11 @@ class RunOptions:
 
 def fly(cfg: RigConfig, spec: OcpSpec, goal: Goal, duration_s: float, opts: RunOptions, log=print) -> dict:
     """Home, arm, fly ``goal`` for ``duration_s`` and stop; returns the run summary."""
-    ocp = Ocp(cfg, spec)
+    lc = opts.loop or LoopConfig(clock=opts.clock)
+    plan_cfg, note = flight_config(cfg, lc)
+    if note is not None:
+        log(f"cdpr-hil: note: {note}")
+    ocp = Ocp(plan_cfg, spec)
     controller = NmpcController(ocp, make_backend(opts.solver, ocp, **opts.solver_options), goal)
     buses: list[can.BusABC] = []
     rig = None
@@ -68,9 +72,7 @@ def fly(cfg: RigConfig, spec: OcpSpec, goal: Goal, duration_s: float, opts: RunO
             ).start()
         sink = open_sink(opts.rrd, viewer=opts.viewer, serve=opts.serve, cfg=cfg, recording_name="cdpr-hil")
         winches = CanWinches(cfg, ctl_bus, can_log=opts.can_log)
-        loop = HilLoop(
-            cfg, winches, controller, loop=opts.loop or LoopConfig(clock=opts.clock), telemetry=sink, log=log
-        )
+        loop = HilLoop(cfg, winches, controller, loop=lc, telemetry=sink, log=log)
         if opts.signals:
             install_signal_handlers(loop)
         summary = loop.run(duration_s)
@@ -88,4 +90,5 @@ def fly(cfg: RigConfig, spec: OcpSpec, goal: Goal, duration_s: float, opts: RunO
         rs = rig.summary()
         summary["rig"] = {k: rs[k] for k in ("frames", "watchdog_trips", "faults", "winches") if k in rs}
     summary["goal"] = goal.name
+    summary["planned_z_max_m"] = plan_cfg.limits.z_max_m
     return summary

@@ -30,7 +30,7 @@ import os
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -94,6 +94,27 @@ class LoopConfig:
     # Realtime only: how long another thread (an in-process rig, telemetry) may hold the interpreter lock
     # before it must hand it over; Python's 5 ms default is half a control period.
     switch_interval_s: float = 0.0005
+
+
+def flight_config(cfg: RigConfig, lc: LoopConfig) -> tuple[RigConfig, str | None]:
+    """The rig as the controller plans for it in the loop, and a note when that differs from ``cfg``.
+
+    The loop faults on an estimate closer than ``winch_clearance_m`` below the lowest winch (forward
+    kinematics cannot see the height there: every cable is horizontal). A height limit above that, as
+    the paper's ``z_max_m = 0`` at the winches' plane, lets a plan ride its limit where the loop must
+    stop it (the dynamic circle does, 0.63 s in). So the controller plans with the limit lowered to
+    ``pose_margin_m`` below the highest pose the loop accepts: the margin a height fault keeps anyway.
+    """
+    lim = cfg.limits
+    top = float(cfg.rig.winches_array[:, 2].min()) - lc.winch_clearance_m - lc.pose_margin_m
+    if lim.z_max_m <= top:
+        return cfg, None
+    note = (
+        f"limits.z_max_m = {lim.z_max_m:g} m is above what the loop can fly ({lc.winch_clearance_m:g} m "
+        f"under the lowest winch, less its {lc.pose_margin_m:g} m pose margin): the controller plans with "
+        f"z <= {top:g} m"
+    )
+    return replace(cfg, limits=replace(lim, z_max_m=top)), note
 
 
 class RunStats:

@@ -226,3 +226,42 @@ def test_a_realtime_run_leaves_the_process_as_it_found_it(cfg: RigConfig) -> Non
     assert _vm_locked_kb() == locked
     permitted = not any("SCHED_FIFO" in n for n in s["realtime_notes"])
     print(f"SCHED_FIFO was {'permitted' if permitted else 'not permitted'} here: {s['realtime_notes']}")
+
+
+def test_the_controller_plans_inside_the_envelope_the_loop_can_fly(cfg: RigConfig) -> None:
+    """The paper's height limit is the winches' plane, where the loop must stop a pose it cannot estimate;
+    the loop's controller plans 0.06 m under it, so the dynamic circle, which rides its height limit, flies
+    (with the paper's limit it ended in pose_out_of_bounds 0.63 s in)."""
+    from dataclasses import replace
+
+    from cdpr_hil.goals import Circle
+    from cdpr_hil.loop import LoopConfig, flight_config
+
+    lc = LoopConfig()
+    planned, note = flight_config(cfg, lc)
+    assert cfg.limits.z_max_m == 0.0 and planned.limits.z_max_m == pytest.approx(-0.06)
+    assert "z <= -0.06 m" in note and planned.limits.z_min_m == cfg.limits.z_min_m
+    low = replace(cfg, limits=replace(cfg.limits, z_max_m=-0.2))
+    assert flight_config(low, lc) == (low, None)
+
+    notes: list[str] = []
+    s = fly(cfg, OcpSpec.dynamic("circle"), Circle(), 1.0, RunOptions(solver="rti", signals=False),
+            log=notes.append)  # fmt: skip
+    assert s["faults"] == [] and s["steps"] == 200, s["faults"]
+    assert s["planned_z_max_m"] == pytest.approx(-0.06) and any("plans with" in n for n in notes)
+    # the loop's envelope held: no pose above the planned limit by more than the pose margin
+    assert s["z_m"]["max"] <= -0.06 + lc.pose_margin_m
+
+
+def test_a_pose_outside_the_loops_envelope_is_named_whatever_the_controller_plans(
+    cfg: RigConfig, monkeypatch
+) -> None:
+    """The envelope is the loop's, not the planner's: a controller planning up to the winches' plane (the
+    paper's limit, unlowered) takes the dynamic circle into it, and the loop names the pose and stops."""
+    from cdpr_hil import app
+    from cdpr_hil.goals import Circle
+
+    monkeypatch.setattr(app, "flight_config", lambda cfg, lc: (cfg, None))
+    s = fly(cfg, OcpSpec.dynamic("circle"), Circle(), 1.0, RunOptions(solver="rti", signals=False))
+    assert [f["name"] for f in s["faults"]] == ["pose_out_of_bounds"], s["faults"]
+    assert s["planned_z_max_m"] == 0.0 and s["steps"] < 200 and s["final_state"] == "IDLE"

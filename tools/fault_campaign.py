@@ -60,7 +60,7 @@ from cdpr_hil import nmpc
 from cdpr_hil.config import RigConfig
 from cdpr_hil.goals import FigureEight, Goal
 from cdpr_hil.hardware import CanWinches
-from cdpr_hil.loop import HilLoop, LoopConfig
+from cdpr_hil.loop import HilLoop, LoopConfig, flight_config
 from cdpr_hil.nmpc import IpoptBackend, NmpcController, SolveResult, make_backend
 from cdpr_hil.ocp import Ocp, OcpSpec
 from cdpr_hil.rig_sim import (
@@ -461,7 +461,8 @@ def fly_case(
     controller's side (lockstep only): the world goes on after the controller stops, so a winch whose
     DISARM was lost brakes on its watchdog as it would on the rig. ``on_built(rig, winches, loop)`` is
     called once everything is assembled, before the run (the soak keeps them to measure)."""
-    ocp = Ocp(cfg, spec)
+    lc = loop_config or campaign_loop_config(clock)
+    ocp = Ocp(flight_config(cfg, lc)[0], spec)  # as app.fly plans
     controller = NmpcController(ocp, make_backend(solver, ocp, **(solver_options or {})), goal)
     channel = f"cdpr-campaign-{os.getpid()}-{next(_channels)}"
     buses: list[can.BusABC] = []
@@ -491,7 +492,6 @@ def fly_case(
             drop=drop,
         )
         winches = CanWinches(cfg, tap, can_log=can_log)  # type: ignore[arg-type]
-        lc = loop_config or campaign_loop_config(clock)
         loop = HilLoop(cfg, winches, controller, loop=lc, telemetry=sink, log=lines.append)
         if on_built is not None:
             on_built(rig, winches, loop)
@@ -840,12 +840,16 @@ def cases(full: bool) -> list[Case]:
         Case(
             "push",
             "80 N × 0.2 s",
-            DETECTED,
-            "a blow that throws the payload up into the winches' plane must be named (pose out of bounds)",
+            EITHER,
+            "a 16 N·s blow (8 m/s on 2 kg): the controller, planning 6 cm under the winches' plane, catches "
+            "it and the payload swings ~1 m out and back, no limit at stake; one that reaches the loop's "
+            "envelope (1 cm under the plane) must be named (pose out of bounds, or the estimate that fails "
+            "there). Until the controller planned inside the envelope this blow threw the payload into it",
             names=ESTIMATE_FAULTS,
             faults=FaultConfig(push=Push((80.0, 0.0, 0.0), INJECT_S, 0.2)),
             inject_s=INJECT_S,
             detect_cycles=None,
+            max_error_m=math.inf,
         ),
     )
     c += [
