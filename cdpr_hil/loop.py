@@ -63,6 +63,11 @@ _TRANSITIONS = {
 }
 
 
+# The rest of a cycle after the command (statistics, telemetry, waking for the next): what "auto" leaves
+# room for besides the preparation.
+_BOOKKEEPING_S = 0.001
+
+
 class LoopFault(RuntimeError):
     """A condition that ends the run through the safe stop path; ``name`` is machine-readable."""
 
@@ -70,6 +75,9 @@ class LoopFault(RuntimeError):
         self.name = name
         self.detail = detail
         super().__init__(f"{name}: {detail}")
+
+
+PREPARATION_TIMINGS = ("auto", "after_command", "during_read")
 
 
 @dataclass(frozen=True)
@@ -94,6 +102,15 @@ class LoopConfig:
     # Realtime only: how long another thread (an in-process rig, telemetry) may hold the interpreter lock
     # before it must hand it over; Python's 5 ms default is half a control period.
     switch_interval_s: float = 0.0005
+    # When split RTI's preparation for the next step runs: "after_command" (right after the torque frames,
+    # out of the next cycle's measurement-to-command latency), "during_read" (while the winches answer the
+    # next SYNC: out of the cycle's critical path) or "auto": after the command when the period has room
+    # for it (always in lockstep), else during the read (at 200 Hz the period has no room for both).
+    preparation: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.preparation not in PREPARATION_TIMINGS:
+            raise ValueError(f"preparation must be one of {PREPARATION_TIMINGS}, got {self.preparation!r}")
 
 
 def flight_config(cfg: RigConfig, lc: LoopConfig) -> tuple[RigConfig, str | None]:
@@ -343,6 +360,7 @@ class HilLoop:
         self._armed = False
         self._prepare_next = getattr(controller.backend, "prepare_next", None)
         self._next_step_prepared = False
+        self._prepare_s = 0.0  # the longest recent preparation (decaying), for the "auto" timing
 
     # ------------------------------------------------------------------------------------------ helpers
 
@@ -387,11 +405,27 @@ class HilLoop:
         self._next_deadline += self.h
 
     def _prepare(self) -> None:
-        """Split RTI's preparation for the coming step (linearise at the shifted plan, fill the QP), once:
-        it needs the last plan, not the measurement, so it runs while the winches answer the SYNC."""
+        """Split RTI's preparation for the coming step (linearise at the shifted plan, fill the QP), once.
+        It needs the last plan, not the measurement: after the command, or while the winches answer (the
+        read calls this then, and it does nothing if the step is prepared already)."""
         if self._prepare_next is not None and not self._next_step_prepared:
+            t0 = time.perf_counter()
             self._prepare_next()
+            # a decaying maximum: what the period must have room for
+            self._prepare_s = max(0.95 * self._prepare_s, time.perf_counter() - t0)
         self._next_step_prepared = True
+
+    def _prepare_after_command(self) -> None:
+        """The preparation now, after the command, when that is the configured timing or (auto) the period
+        has room for it and the cycle's bookkeeping; else the next read runs it while the winches answer."""
+        timing = self.lc.preparation
+        if timing == "during_read":
+            return
+        if timing == "auto" and self.lc.clock == "realtime":
+            room = self._next_deadline - time.monotonic()
+            if room < 2.0 * self._prepare_s + _BOOKKEEPING_S:
+                return
+        self._prepare()
 
     def _read_estimate(self) -> tuple[np.ndarray, Feedback]:
         fb = self.winches.read(self._timeout, meanwhile=self._prepare)
@@ -528,6 +562,7 @@ class HilLoop:
         # step, and the preparation's own first call is not paid inside an armed cycle.
         self._next_step_prepared = False
         self._prepare()
+        self._prepare_s = 0.0  # the first call's costs are not what the armed period must make room for
         c.steps = c.failures = c.fallbacks = 0
         # What the winches sent meanwhile (heartbeats) is handled now, not inside the next deadline.
         self.winches.poll(0.0)
@@ -552,9 +587,10 @@ class HilLoop:
             if self.lc.clock == "realtime" and cmd.solve_s > self.lc.solve_budget_fraction * self.h:
                 self.overruns += 1
             consecutive = consecutive + 1 if fallback else 0
-            self._next_step_prepared = False  # the next read prepares from this step's plan
+            self._next_step_prepared = False  # this step's plan is the next one's guess
             sent = self._write(cmd.torque_nm, state)
             latency = time.monotonic() - fb.last_frame_s if math.isfinite(fb.last_frame_s) else float("nan")
+            self._prepare_after_command()
             jerk = model.jerk(self.cfg, state[:3], state[3:], cmd.torque_nm, cmd.torque_rate_nmps)
             goal = self.controller.goal.position(t_s)
             self.stats.add(

@@ -82,45 +82,59 @@ def test_every_armed_step_finds_its_linearisation_prepared(cfg: RigConfig, monke
     assert prepared_here == [True] + [False] * 10  # the warm-up prepares itself, the armed steps do not
 
 
-def test_the_preparation_runs_while_the_winches_answer(cfg: RigConfig, monkeypatch) -> None:
-    """Split RTI as the canonical scheme times it: each armed step's preparation runs once, after its
-    SYNC went out and before the answers are collected; the warm-up prepares the first armed step."""
+@pytest.mark.parametrize(
+    ("timing", "cycle"), [("auto", "SAQP"), ("after_command", "SAQP"), ("during_read", "SPAQ")]
+)
+def test_the_preparation_runs_once_a_step_where_its_timing_says(
+    cfg: RigConfig, monkeypatch, timing: str, cycle: str
+) -> None:
+    """Split RTI: each armed step's preparation runs once, after the previous command (S A Q P: SYNC out,
+    answers in, solve, prepare) or while the winches answer (S P A Q); lockstep's "auto" is after the
+    command. The warm-up prepares the first armed step either way."""
     from cdpr_hil import hardware, rti
+    from cdpr_hil.loop import LoopConfig
 
     events: list[str] = []
     read, prepare, solve = hardware.CanWinches.read, rti.RtiBackend.prepare_next, rti.RtiBackend.solve
 
     def read_spy(self, timeout_s, meanwhile=None):
         def during():
-            events.append("sync out")
+            events.append("S")
             if meanwhile is not None:
                 meanwhile()
 
         fb = read(self, timeout_s, during)
-        events.append("answers in")
+        events.append("A")
         return fb
 
     def prepare_spy(self, *args, **kwargs):
-        events.append("prepare")
+        events.append("P")
         return prepare(self, *args, **kwargs)
 
     def solve_spy(self, *args, **kwargs):
-        events.append("solve")
+        events.append("Q")
         return solve(self, *args, **kwargs)
 
     monkeypatch.setattr(hardware.CanWinches, "read", read_spy)
     monkeypatch.setattr(rti.RtiBackend, "prepare_next", prepare_spy)
     monkeypatch.setattr(rti.RtiBackend, "solve", solve_spy)
-    s = fly(cfg, FAST, FigureEight(), 0.1, RunOptions(solver="rti", signals=False))
+    opts = RunOptions(solver="rti", signals=False, loop=LoopConfig(preparation=timing))
+    s = fly(cfg, FAST, FigureEight(), 0.1, opts)
     assert s["faults"] == [] and s["steps"] == 10
-    warm_up = events.index("solve")
-    assert events[warm_up : warm_up + 2] == ["solve", "prepare"]
-    armed = events[warm_up + 2 :]
-    first = armed.index("solve")
-    assert armed[first - 2 : first + 1] == ["sync out", "answers in", "solve"]  # prepared by the warm-up
-    steps = "".join({"sync out": "S", "prepare": "P", "answers in": "A", "solve": "Q"}[e] for e in armed)
-    # every later armed step: SYNC, its preparation, the answers, the feedback solve
-    assert steps[steps.index("Q") + 1 :].count("SPAQ") == 9
+    trace = "".join(events)
+    warm_up = trace.index("QP")  # the warm-up solve and its preparation, before arming
+    armed = trace[warm_up + 2 :]
+    first = armed.index("Q")
+    assert armed[first - 2 : first + 1] == "SAQ"  # the first armed step: prepared by the warm-up
+    rest = armed[first + 1 :]
+    if cycle == "SAQP":
+        assert rest.startswith("P") and rest[1:].count("SAQP") == 9  # (the last step prepares for none)
+    else:
+        assert rest.count("SPAQ") == 9
+    assert armed.count("Q") == 10 and armed.count("P") == 9 + (cycle == "SAQP")
+
+    with pytest.raises(ValueError, match="preparation"):
+        LoopConfig(preparation="sometimes")
 
 
 def test_feedback_arrival_is_the_frames_receive_time(cfg: RigConfig) -> None:
