@@ -281,10 +281,14 @@ class Plant:
                         by += uy * base[i]
                         bz += uz * base[i]
                 solved = solve_spd3((a11, a12, a13, a22, a23, a33), (bx, by, bz), 0.0)
-                assert solved is not None  # m I + j Σ u uᵀ with m > 0 is never singular
-                ax, ay, az = solved
-                t = {i: base[i] - j * (units[i][0] * ax + units[i][1] * ay + units[i][2] * az)
-                     for i in range(n) if coupled[i]}  # fmt: skip
+                # m I + j Σ u uᵀ (m > 0) is singular only with NaN in it: the state has diverged, and the
+                # substep's check halts the plant on the NaN this carries.
+                ax, ay, az = solved if solved is not None else (math.nan, math.nan, math.nan)
+                t = {}
+                for i in range(n):
+                    if coupled[i]:
+                        ux, uy, uz = units[i]
+                        t[i] = base[i] - j * (ux * ax + uy * ay + uz * az)
                 worst = min(t, key=t.__getitem__)
                 if t[worst] >= 0.0:
                     for i, ti in t.items():
