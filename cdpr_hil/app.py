@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from cdpr_hil.loop import HilLoop, LoopConfig, flight_config, install_signal_han
 from cdpr_hil.nmpc import NmpcController, make_backend
 from cdpr_hil.ocp import Ocp, OcpSpec
 from cdpr_hil.rig_sim import FaultConfig, VirtualRig, open_bus
-from cdpr_hil.telemetry import open_sink
+from cdpr_hil.telemetry import Telemetry, open_sink
 
 _channels = itertools.count()
 
@@ -37,6 +38,33 @@ class RunOptions:
     loop: LoopConfig | None = None
     solver_options: dict = field(default_factory=dict)
     signals: bool = True
+
+
+def close_run(
+    sink: Telemetry | None,
+    winches: CanWinches | None,
+    rig: VirtualRig | None,
+    buses: list[can.BusABC],
+    also: Callable[[], None] | None = None,
+) -> None:
+    """Close a run's parts on every exit path, in the order that leaves the records complete: telemetry
+    (the .rrd), the CAN log, the rig, ``also`` (e.g. another node on the bus), the buses."""
+    if sink is not None:
+        sink.close()
+    if winches is not None:
+        winches.close()
+    if rig is not None:
+        rig.stop()
+    if also is not None:
+        also()
+    for bus in buses:
+        bus.shutdown()
+
+
+def rig_account(rig: VirtualRig) -> dict:
+    """The virtual rig's own account of a run, for the summary: frames, watchdog trips, plant faults."""
+    rs = rig.summary()
+    return {k: rs[k] for k in ("frames", "watchdog_trips", "faults", "winches") if k in rs}
 
 
 def fly(cfg: RigConfig, spec: OcpSpec, goal: Goal, duration_s: float, opts: RunOptions, log=print) -> dict:
@@ -77,18 +105,9 @@ def fly(cfg: RigConfig, spec: OcpSpec, goal: Goal, duration_s: float, opts: RunO
             install_signal_handlers(loop)
         summary = loop.run(duration_s)
     finally:
-        # Everything is closed on every exit path, so the CAN log and the .rrd are complete.
-        if sink is not None:
-            sink.close()
-        if winches is not None:
-            winches.close()
-        if rig is not None:
-            rig.stop()
-        for bus in buses:
-            bus.shutdown()
+        close_run(sink, winches, rig, buses)
     if rig is not None:
-        rs = rig.summary()
-        summary["rig"] = {k: rs[k] for k in ("frames", "watchdog_trips", "faults", "winches") if k in rs}
+        summary["rig"] = rig_account(rig)
     summary["goal"] = goal.name
     summary["planned_z_max_m"] = plan_cfg.limits.z_max_m
     return summary

@@ -57,6 +57,7 @@ import numpy as np
 
 import firmware_protocol as fp
 from cdpr_hil import nmpc
+from cdpr_hil.app import close_run, rig_account
 from cdpr_hil.config import RigConfig
 from cdpr_hil.goals import FigureEight, Goal
 from cdpr_hil.hardware import CanWinches
@@ -510,19 +511,9 @@ def fly_case(
         after["frames_final"] = dict(winches.frames)  # the summary's, plus the observation window's
         after["rejected_final"] = dict(winches.rejected_by_reason)
     finally:
-        # The same order as app.fly: telemetry, the CAN log, the rig, the buses.
-        if sink is not None:
-            sink.close()
-        if winches is not None:
-            winches.close()
-        if rig is not None:
-            rig.stop()
-        if noise is not None:
-            noise.shutdown()
-        for bus in buses:
-            bus.shutdown()
+        close_run(sink, winches, rig, buses, also=None if noise is None else noise.shutdown)
     rs = rig.summary()
-    summary["rig"] = {k: rs[k] for k in ("frames", "watchdog_trips", "faults", "winches") if k in rs}
+    summary["rig"] = rig_account(rig)
     summary["goal"] = goal.name
     if sink is not None and hasattr(sink, "stats"):
         after["telemetry"] = sink.stats().as_dict()
