@@ -61,10 +61,10 @@ def close_run(
         bus.shutdown()
 
 
-def rig_account(rig: VirtualRig) -> dict:
-    """The virtual rig's own account of a run, for the summary: frames, watchdog trips, plant faults."""
-    rs = rig.summary()
-    return {k: rs[k] for k in ("frames", "watchdog_trips", "faults", "winches") if k in rs}
+def rig_account(rig_summary: dict) -> dict:
+    """The part of the virtual rig's own summary a run summary carries: frames, watchdog trips, plant
+    faults, winches."""
+    return {k: rig_summary[k] for k in ("frames", "watchdog_trips", "faults", "winches") if k in rig_summary}
 
 
 def fly(cfg: RigConfig, spec: OcpSpec, goal: Goal, duration_s: float, opts: RunOptions, log=print) -> dict:
@@ -107,7 +107,7 @@ def fly(cfg: RigConfig, spec: OcpSpec, goal: Goal, duration_s: float, opts: RunO
     finally:
         close_run(sink, winches, rig, buses)
     if rig is not None:
-        summary["rig"] = rig_account(rig)
+        summary["rig"] = rig_account(rig.summary())
     summary["goal"] = goal.name
     summary["planned_z_max_m"] = plan_cfg.limits.z_max_m
     return summary

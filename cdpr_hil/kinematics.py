@@ -35,7 +35,7 @@ def velocity_from_rates(winches_m: np.ndarray, position_m: np.ndarray, rates_mps
     """Least-squares payload velocity from measured cable rates (pseudo-inverse of ∂L/∂x)."""
     w = np.asarray(winches_m, dtype=float)
     rates = np.asarray(rates_mps, dtype=float)
-    _, units = _cables(w.tolist(), np.asarray(position_m, dtype=float).tolist())
+    _, units = lengths_and_units(w.tolist(), np.asarray(position_m, dtype=float).tolist())
     # ∂L/∂x = −U: the normal equations UᵀU v = −Uᵀ L̇; SVD only where they are singular (the payload in
     # the winches' plane), where the pseudo-inverse's minimum-norm answer is the one wanted.
     a, b = _normal_equations(units, (-rates).tolist())
@@ -64,8 +64,11 @@ class FkResult:
 # overhead. Hence the scalar helpers below (any number of cables, 3 unknowns).
 
 
-def _cables(winches: list[list[float]], at: list[float]) -> tuple[list[float], list[tuple[float, ...]]]:
-    """Lengths and unit vectors (payload → winch, = −∂L/∂x) at ``at``; NaN where a winch is at ``at``."""
+def lengths_and_units(
+    winches: list[list[float]] | list[tuple[float, ...]], at: list[float]
+) -> tuple[list[float], list[tuple[float, ...]]]:
+    """Lengths and unit vectors (payload → winch, = −∂L/∂x) at ``at``, in plain floats (also the virtual
+    rig's plant's geometry); NaN where a winch is at ``at``."""
     x, y, z = at
     lengths, units = [], []
     for wx, wy, wz in winches:
@@ -145,7 +148,7 @@ def forward_kinematics(
     lam = 1e-6
 
     def residuals(at: list[float]) -> tuple[list[float], list[tuple[float, ...]], float]:
-        length, unit = _cables(w, at)
+        length, unit = lengths_and_units(w, at)
         r = [li - mi for li, mi in zip(length, measured, strict=True)]
         return r, unit, sum(ri * ri for ri in r)
 

@@ -55,7 +55,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cdpr_hil.config import ConfigError, RigConfig
-from cdpr_hil.kinematics import solve_spd3
+from cdpr_hil.kinematics import lengths_and_units, solve_spd3
 from cdpr_hil.model import static_tension_distribution
 
 
@@ -190,8 +190,6 @@ class Plant:
         braked = np.asarray(braked, dtype=bool)
         engage = braked & ~modes.braked
         release = ~braked & modes.braked
-        if not (engage.any() or release.any()):
-            return
         ld = self._z[6 : 6 + self.n]
         modes.lock_m = np.where(engage, ld, modes.lock_m)
         modes.free = modes.free & ~engage
@@ -231,18 +229,14 @@ class Plant:
         drive = (torque_nm / self._r).tolist()
         j, k, c = self._j, self._k, self._c
         vv = vx * vx + vy * vy + vz * vz
-        units: list[tuple[float, float, float]] = []
         kappa, friction, tension = [0.0] * n, [0.0] * n, [0.0] * n
         taut_braked, coupled = [False] * n, [False] * n
         fx, fy, fz = force_n.tolist()
         fz -= self._g[2]
-        for i, (wx, wy, wz) in enumerate(self._w_list):
-            dx, dy, dz = wx - px, wy - py, wz - pz
-            length = math.sqrt(dx * dx + dy * dy + dz * dz) or math.nan  # NaN, not a ZeroDivisionError
-            ux, uy, uz = dx / length, dy / length, dz / length
+        lengths, units = lengths_and_units(self._w_list, [px, py, pz])
+        for i, (length, (ux, uy, uz)) in enumerate(zip(lengths, units, strict=True)):
             uv = ux * vx + uy * vy + uz * vz
             rate = -uv
-            units.append((ux, uy, uz))
             kappa[i] = (vv - uv * uv) / length
             friction[i] = self._friction_n(rate)
             if braked[i]:
@@ -327,14 +321,13 @@ class Plant:
             # floats, as :meth:`_evaluate` (this runs after every substep).
             px, py, pz, vx, vy, vz = z[:6].tolist()
             braked, slip, lock = modes.braked.tolist(), modes.slip_m.tolist(), modes.lock_m.tolist()
-            for i, (wx, wy, wz) in enumerate(self._w_list):
-                dx, dy, dz = wx - px, wy - py, wz - pz
-                length = math.sqrt(dx * dx + dy * dy + dz * dz) or math.nan
+            lengths, units = lengths_and_units(self._w_list, [px, py, pz])
+            for i, (length, (ux, uy, uz)) in enumerate(zip(lengths, units, strict=True)):
                 cable = length - slip[i]
                 if braked[i] and not cable > lock[i]:
                     z[6 + i], z[6 + n + i] = lock[i], 0.0
                 else:
-                    z[6 + i], z[6 + n + i] = cable, -(dx * vx + dy * vy + dz * vz) / length
+                    z[6 + i], z[6 + n + i] = cable, -(ux * vx + uy * vy + uz * vz)
             return
         geo = _geometry(self._w, z[:3], z[3:6])
         ld, ldr = z[6 : 6 + n], z[6 + n :]

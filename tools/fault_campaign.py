@@ -513,7 +513,7 @@ def fly_case(
     finally:
         close_run(sink, winches, rig, buses, also=None if noise is None else noise.shutdown)
     rs = rig.summary()
-    summary["rig"] = rig_account(rig)
+    summary["rig"] = rig_account(rs)
     summary["goal"] = goal.name
     if sink is not None and hasattr(sink, "stats"):
         after["telemetry"] = sink.stats().as_dict()
