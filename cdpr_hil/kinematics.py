@@ -38,7 +38,7 @@ def velocity_from_rates(winches_m: np.ndarray, position_m: np.ndarray, rates_mps
     _, units = lengths_and_units(w.tolist(), np.asarray(position_m, dtype=float).tolist())
     # ∂L/∂x = −U: the normal equations UᵀU v = −Uᵀ L̇; SVD only where they are singular (the payload in
     # the winches' plane), where the pseudo-inverse's minimum-norm answer is the one wanted.
-    a, b = _normal_equations(units, (-rates).tolist())
+    a, b = normal_equations(units, (-rates).tolist())
     v = solve_spd3(a, b, 0.0)
     if v is None:
         return np.linalg.pinv(length_jacobian(w, position_m)) @ rates
@@ -79,7 +79,7 @@ def lengths_and_units(
     return lengths, units
 
 
-def _normal_equations(
+def normal_equations(
     units: list[tuple[float, ...]], rhs: list[float]
 ) -> tuple[tuple[float, ...], tuple[float, float, float]]:
     """UᵀU (upper triangle: a11 a12 a13 a22 a23 a33) and Uᵀ·rhs."""
@@ -124,6 +124,44 @@ def solve_spd3(
     )
 
 
+@dataclass(frozen=True)
+class PosePrior:
+    """A Gaussian prior on the pose for :func:`forward_kinematics`: the cost becomes
+    ``‖L(x) − L_meas‖² + (x − mean)ᵀ W (x − mean)``, with ``weight`` W = σ_L²·P⁻¹ (symmetric, upper
+    triangle a11 a12 a13 a22 a23 a33; dimensionless: a cable length's own weight is 1)."""
+
+    mean_m: tuple[float, float, float]
+    weight: tuple[float, float, float, float, float, float]
+
+
+def sym3_times(a: tuple[float, ...], v: list[float] | tuple[float, ...]) -> tuple[float, float, float]:
+    """A·v for symmetric A given by its upper triangle (a11 a12 a13 a22 a23 a33)."""
+    a11, a12, a13, a22, a23, a33 = a
+    x, y, z = v
+    return (a11 * x + a12 * y + a13 * z, a12 * x + a22 * y + a23 * z, a13 * x + a23 * y + a33 * z)
+
+
+def sym3_quadratic(a: tuple[float, ...], v: list[float] | tuple[float, ...]) -> float:
+    """vᵀ A v for symmetric A given by its upper triangle."""
+    av = sym3_times(a, v)
+    return av[0] * v[0] + av[1] * v[1] + av[2] * v[2]
+
+
+def sym3_inverse(a: tuple[float, ...]) -> tuple[float, float, float, float, float, float] | None:
+    """A⁻¹ (upper triangle) of symmetric positive-definite A by its adjugate; None if singular."""
+    a11, a12, a13, a22, a23, a33 = a
+    c11 = a22 * a33 - a23 * a23
+    c12 = a13 * a23 - a12 * a33
+    c13 = a12 * a23 - a13 * a22
+    det = a11 * c11 + a12 * c12 + a13 * c13
+    if not det > 1e-300:  # also catches NaN
+        return None
+    c22 = a11 * a33 - a13 * a13
+    c23 = a12 * a13 - a11 * a23
+    c33 = a11 * a22 - a12 * a12
+    return (c11 / det, c12 / det, c13 / det, c22 / det, c23 / det, c33 / det)
+
+
 def forward_kinematics(
     winches_m: np.ndarray,
     lengths_m: np.ndarray,
@@ -131,35 +169,71 @@ def forward_kinematics(
     residual_bound_m: float,
     step_tol_m: float = 1e-10,
     max_iterations: int = 30,
+    prior: PosePrior | None = None,
 ) -> FkResult:
-    """Levenberg–Marquardt on ‖L(x) − L_meas‖², warm-started at ``initial_m`` (the previous pose).
+    """Levenberg–Marquardt on ‖L(x) − L_meas‖² (plus the ``prior``'s term, if given), warm-started at
+    ``initial_m`` (the previous pose, or the prior's mean).
 
     From a warm start one or two Gauss–Newton steps converge; the damping only matters after a jump.
-    ``residual_bound_m`` is the RMS length residual above which the measurement is declared inconsistent.
+    ``residual_bound_m`` is the RMS length residual above which the measurement is declared inconsistent;
+    the residual is the cables' alone, the prior's term is not in it.
     """
     meas = np.asarray(lengths_m, dtype=float)
     x0 = np.asarray(initial_m, dtype=float)
     if not (np.all(np.isfinite(meas)) and np.all(np.isfinite(x0))):
         nan = np.full(3, np.nan)
         return FkResult(nan, np.full(len(meas), np.nan), math.inf, 0, False, False)
-    w = np.asarray(winches_m, dtype=float).tolist()
-    measured = meas.tolist()
-    x = x0.tolist()
+    x, r, _, it, converged = solve_pose(
+        np.asarray(winches_m, dtype=float).tolist(),
+        meas.tolist(),
+        x0.tolist(),
+        step_tol_m,
+        max_iterations,
+        prior,
+    )
+    rms = math.sqrt(sum(ri * ri for ri in r) / len(r)) if r else 0.0
+    return FkResult(np.array(x), -np.array(r), rms, it, converged, converged and rms <= residual_bound_m)
+
+
+def solve_pose(
+    winches: list[list[float]],
+    measured: list[float],
+    x: list[float],
+    step_tol_m: float,
+    max_iterations: int,
+    prior: PosePrior | None = None,
+) -> tuple[list[float], list[float], list[tuple[float, ...]], int, bool]:
+    """:func:`forward_kinematics`' iteration in plain floats, on finite inputs: (pose, model − measured
+    lengths, unit vectors at the pose, iterations, converged)."""
     lam = 1e-6
+    if prior is None:
+        mean, wp = [0.0, 0.0, 0.0], (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    else:
+        mean, wp = list(prior.mean_m), prior.weight
+    w11, w12, w13, w22, w23, w33 = wp
 
     def residuals(at: list[float]) -> tuple[list[float], list[tuple[float, ...]], float]:
-        length, unit = lengths_and_units(w, at)
+        length, unit = lengths_and_units(winches, at)
         r = [li - mi for li, mi in zip(length, measured, strict=True)]
-        return r, unit, sum(ri * ri for ri in r)
+        cost = sum(ri * ri for ri in r)
+        if prior is not None:
+            cost += sym3_quadratic(wp, [at[0] - mean[0], at[1] - mean[1], at[2] - mean[2]])
+        return r, unit, cost
 
     r, unit, cost = residuals(x)
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):  # noqa: B007 - the count is reported
-        # J = −U, so JᵀJ = UᵀU and the Gauss–Newton step −(JᵀJ)⁻¹Jᵀr = (UᵀU)⁻¹Uᵀr
-        step = solve_spd3(*_normal_equations(unit, r), lam)
+        # J = −U, so JᵀJ = UᵀU and the Gauss–Newton step −(JᵀJ)⁻¹Jᵀr = (UᵀU)⁻¹Uᵀr; with the prior,
+        # (UᵀU + W) δ = Uᵀr − W (x − mean)
+        (a11, a12, a13, a22, a23, a33), (b1, b2, b3) = normal_equations(unit, r)
+        if prior is not None:
+            a11, a12, a13, a22, a23, a33 = a11 + w11, a12 + w12, a13 + w13, a22 + w22, a23 + w23, a33 + w33
+            p1, p2, p3 = sym3_times(wp, [x[0] - mean[0], x[1] - mean[1], x[2] - mean[2]])
+            b1, b2, b3 = b1 - p1, b2 - p2, b3 - p3
+        step = solve_spd3((a11, a12, a13, a22, a23, a33), (b1, b2, b3), lam)
         if step is not None:
-            x_new = [xi + si for xi, si in zip(x, step, strict=True)]
+            x_new = [x[0] + step[0], x[1] + step[1], x[2] + step[2]]
             r_new, unit_new, cost_new = residuals(x_new)
             accepted = cost_new <= cost
             if accepted:
@@ -176,8 +250,7 @@ def forward_kinematics(
         lam *= 10.0
         if lam > 1e8:
             break
-    rms = math.sqrt(cost / len(meas))
-    return FkResult(np.array(x), -np.array(r), rms, it, converged, converged and rms <= residual_bound_m)
+    return x, r, unit, it, converged
 
 
 def quantisation_residual_bound_m(cfg: RigConfig, noise_m: float = 0.0, factor: float = 4.0) -> float:

@@ -1,10 +1,9 @@
 """The HIL control loop: read → estimate → plan → actuate → write, one cycle every h.
 
 1. **read**: SYNC, then every winch's encoder feedback for that SYNC (a deadline inside the cycle; late,
-   missing, stale-counter and bad frames are counted, a missing winch is carried on its last reading
-   for at most ``max_missing_cycles``);
-2. **estimate**: counts → cable lengths → forward kinematics (pose, residual check) and velocity from the
-   encoder rates by the pseudo-inverse;
+   missing, stale-counter and bad frames are counted, a winch may miss ``max_missing_cycles`` in a row);
+2. **estimate**: counts → cable lengths → pose and velocity (:mod:`cdpr_hil.estimator`: forward
+   kinematics with the model's prediction as its prior, the residual checked; the encoder rates);
 3. **plan**: the warm-started NMPC; a failed or over-budget solve applies the previous plan's next input;
 4. **actuate**: planned torques plus the winch model's compensation (drum inertia, viscous and Coulomb
    friction), clamped in :meth:`CanWinches.write` to the torque and rate limits;
@@ -38,6 +37,7 @@ import firmware_protocol as fp
 from cdpr_hil import kinematics as kin
 from cdpr_hil import model
 from cdpr_hil.config import RigConfig
+from cdpr_hil.estimator import Estimator
 from cdpr_hil.hardware import CanWinches, Feedback
 from cdpr_hil.nmpc import NmpcController
 from cdpr_hil.stats import LogHistogram
@@ -87,6 +87,10 @@ class LoopConfig:
     max_missing_cycles: int = 3
     max_consecutive_fallbacks: int = 20
     fk_residual_factor: float = 50.0  # × the quantisation bound
+    # The estimator's process noise: the payload acceleration its model (eq. 1 at the applied tensions)
+    # does not know. Larger trusts the encoders more; it matters only where they say little (the height
+    # near the winches' plane) or nothing (a cycle with no answer).
+    accel_noise_mps2: float = 20.0
     home_tolerance_m: float = 0.005
     pose_margin_m: float = 0.05  # beyond the height limits (and the winches' footprint) is a fault
     arm_timeout_s: float = 0.5
@@ -249,53 +253,6 @@ def enable_realtime() -> RealtimeSettings:
     return rt
 
 
-class Estimator:
-    """Encoder counts → pose and velocity, with the consistency checks the loop's faults need."""
-
-    def __init__(self, cfg: RigConfig, residual_factor: float, latch_skew_s: float = 0.0) -> None:
-        self.cfg = cfg
-        self.encoder = kin.EncoderMap.homed(cfg)  # the firmware's encoders read zero at home
-        self.base_bound_m = residual_factor * kin.quantisation_residual_bound_m(cfg)
-        # The pose is known to a fraction of an encoder count: iterating below 1/1000 of one buys nothing
-        # (and costs ~0.1 ms an iteration inside the measurement-to-command latency).
-        self.step_tol_m = 1e-3 * cfg.cable_length_per_count_m
-        self.bound_m = self.base_bound_m
-        # Winches latch their encoders on SYNC within a firmware tick of each other: a moving payload's
-        # lengths are then up to skew × cable speed apart, which is not an inconsistency.
-        self.latch_skew_s = latch_skew_s
-        self.position = np.asarray(cfg.home.position_m, dtype=float)
-        self._counts = np.zeros(cfg.rig.n_winches, dtype=np.int64)
-        self._rates = np.zeros(cfg.rig.n_winches)
-        self.missing_cycles = np.zeros(cfg.rig.n_winches, dtype=int)
-        self.last_fk: kin.FkResult | None = None
-        self.last_fk_input: tuple[np.ndarray, np.ndarray] | None = None  # (lengths, start pose)
-
-    def update(self, fb: Feedback, nodes: tuple[int, ...], step_s: float) -> tuple[np.ndarray, kin.FkResult]:
-        for i, node in enumerate(nodes):
-            if node in fb.position_counts:
-                self._counts[i] = fb.position_counts[node]
-                self._rates[i] = fb.velocity_counts_per_s[node]
-                self.missing_cycles[i] = 0
-            else:
-                # Carried on its last reading, moved on by its last rate, for a few cycles at most.
-                self.missing_cycles[i] += 1
-                self._counts[i] += int(round(self._rates[i] * step_s))
-        w = self.cfg.rig.winches_array
-        lengths = self.encoder.lengths_m(self._counts)
-        speed = float(np.max(np.abs(self.encoder.rates_mps(self._rates))))
-        self.bound_m = self.base_bound_m + self.latch_skew_s * speed
-        start = self.position
-        fk = kin.forward_kinematics(
-            w, lengths, start, residual_bound_m=self.bound_m, step_tol_m=self.step_tol_m
-        )
-        self.last_fk = fk
-        self.last_fk_input = (lengths, start)  # what a fault report names
-        if fk.converged and np.all(np.isfinite(fk.position_m)):
-            self.position = fk.position_m
-        velocity = kin.velocity_from_rates(w, self.position, self.encoder.rates_mps(self._rates))
-        return np.concatenate([self.position, velocity]), fk
-
-
 def winch_compensation_nm(
     cfg: RigConfig, state: np.ndarray, torque_nm: np.ndarray, cable_rates_mps: np.ndarray
 ) -> np.ndarray:
@@ -349,7 +306,7 @@ class HilLoop:
         self.overruns = 0
         self.stats = RunStats(self.h, np.asarray(controller.ocp.spec.weights.alpha) > 0)
         skew = self.lc.latch_skew_s if self.lc.clock == "realtime" else 0.0
-        self.estimator = Estimator(cfg, self.lc.fk_residual_factor, skew)
+        self.estimator = Estimator(cfg, self.lc.fk_residual_factor, skew, self.lc.accel_noise_mps2)
         self.torque = model.static_tension_distribution(cfg, np.asarray(cfg.home.position_m)).torque_nm
         self._stop_requested: str | None = None
         self._t_start = time.monotonic()
@@ -500,6 +457,8 @@ class HilLoop:
             torque_nm + winch_compensation_nm(self.cfg, state, torque_nm, rates), self.h
         )
         self.torque = np.clip(torque_nm, self.cfg.limits.torque_min_nm, self.cfg.limits.torque_max_nm)
+        # The estimator's model input: the tension share of what the winches now apply (nothing before ARM).
+        self.estimator.drive(self.torque if self._armed else None)
         return sent
 
     # ---------------------------------------------------------------------------------------- lifecycle
@@ -519,7 +478,6 @@ class HilLoop:
                 raise LoopFault(
                     "not_at_home", f"the payload is {err * 1e3:.1f} mm from the home pose; refusing to arm"
                 )
-        self.estimator.position = state[:3]
         self._warm_up(state)
         if self._stop_requested:
             raise LoopFault("stop_requested", self._stop_requested)

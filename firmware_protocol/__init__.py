@@ -27,6 +27,7 @@ Public API::
     frame_id(kind: FrameKind, node=0) -> int, message_frame_id(msg) -> int, node_ids() -> (1, ..., 8)
     counter_rule(kind) -> (modulus, max_delta)    a frame kind's alive counter rule, from the DBC
     TORQUE_MIN_NM, TORQUE_MAX_NM, WATCHDOG_S, HEARTBEAT_PERIOD_S   read from the DBC
+    VELOCITY_RESOLUTION_COUNTS_PER_S             EncoderFb.Velocity's step, from the DBC
     PROTOCOL_VERSION ("1.1"), SYNC_COUNT_MODULUS, FEEDBACK_SYNC_COUNT_MODULUS, TORQUE_COUNTER_MAX_DELTA
                                                   read from the DBC
     statemachine.after_nmt / after_fault / after_heartbeat / errors_after_clear
@@ -48,6 +49,7 @@ from .frames import (
     node_ids,
     protocol_version,
     signal_range,
+    signal_resolution,
 )
 from .messages import (
     EMCY_CODE_BY_BIT,
@@ -66,6 +68,8 @@ from .messages import (
 )
 
 TORQUE_MIN_NM, TORQUE_MAX_NM = signal_range(FrameKind.TORQUE_COMMAND, "Torque")
+# EncoderFb.Velocity's step (16 counts/s): the encoder rate's quantisation, what an estimator must allow
+VELOCITY_RESOLUTION_COUNTS_PER_S = signal_resolution(FrameKind.ENCODER_FEEDBACK, "Velocity")
 WATCHDOG_S = network_attribute("CdprWatchdogMs") / 1000.0
 HEARTBEAT_PERIOD_S = message_attribute(FrameKind.STATUS, "GenMsgCycleTime") / 1000.0
 MAX_NODES = len(node_ids())
@@ -87,6 +91,7 @@ __all__ = [
     "TORQUE_COUNTER_MAX_DELTA",
     "TORQUE_MAX_NM",
     "TORQUE_MIN_NM",
+    "VELOCITY_RESOLUTION_COUNTS_PER_S",
     "WATCHDOG_S",
     "CounterRx",
     "CounterTx",
@@ -120,4 +125,5 @@ __all__ = [
     "node_ids",
     "protocol_version",
     "signal_range",
+    "signal_resolution",
 ]

@@ -160,6 +160,12 @@ def signal_range(kind: FrameKind, signal: str) -> tuple[float, float]:
     return float(sig.minimum), float(sig.maximum)
 
 
+def signal_resolution(kind: FrameKind, signal: str) -> float:
+    """A signal's physical resolution (its DBC scale): one raw step."""
+    node = 0 if kind in BROADCAST_KINDS else node_ids()[0]
+    return abs(float(spec_for_id(frame_id(kind, node)).message.get_signal_by_name(signal).scale))
+
+
 def protocol_version() -> str:
     """The protocol's version, the number at the end of the DBC's VERSION string ("1.1")."""
     match = re.search(r"(\d+)\.(\d+)$", database().version or "")

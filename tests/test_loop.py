@@ -279,3 +279,16 @@ def test_a_pose_outside_the_loops_envelope_is_named_whatever_the_controller_plan
     s = fly(cfg, OcpSpec.dynamic("circle"), Circle(), 1.0, RunOptions(solver="rti", signals=False))
     assert [f["name"] for f in s["faults"]] == ["pose_out_of_bounds"], s["faults"]
     assert s["planned_z_max_m"] == 0.0 and s["steps"] < 200 and s["final_state"] == "IDLE"
+
+
+def test_the_dynamic_circle_flies_through_lost_feedback_near_the_winches_plane(cfg: RigConfig) -> None:
+    """2 % of the frames lost on the circle (18 m/s, 6 cm under the winches' plane): a winch whose answer
+    is lost is left out of that cycle's estimate. Carried on its own rate instead (the loop's former
+    estimate), its length no longer fit the others' and forward kinematics stopped converging
+    (``estimate_invalid`` after 0.76–2.4 s on seeds 1–4 of this run)."""
+    from cdpr_hil.goals import Circle
+
+    faults = FaultConfig(frame_loss_fraction=0.02, seed=4)
+    s = fly(cfg, OcpSpec.dynamic("circle"), Circle(), 1.5, RunOptions(faults=faults, signals=False))
+    assert s["faults"] == [] and s["steps"] == 300, s["faults"]
+    assert s["final_state"] == "IDLE"

@@ -170,9 +170,10 @@ def test_split_preparation_changes_nothing(cfg: RigConfig) -> None:
         torque = cmd.torque_nm
     # Not bit for bit: in full test runs (only) the two backends differ by 10⁻¹⁵ at the first step,
     # before any split preparation (the arithmetic depends on more than the inputs; buffer alignment in
-    # the BLAS kernels is the likely cause), and a QP stopped at its real-time budget carries that on at
-    # ~10⁻⁸ N·m.
-    np.testing.assert_allclose(np.array(torques), plain.torque_nm, rtol=0, atol=1e-6)
+    # the BLAS kernels is the likely cause), and a QP stopped at its real-time budget carries that on:
+    # ~10⁻⁸ N·m in most full runs, 2.9·10⁻⁶ N·m once (step 14). A linearisation at the wrong point
+    # moves the commands by far more than the torque frame's 1 mN·m resolution; 10⁻⁴ N·m is below it.
+    np.testing.assert_allclose(np.array(torques), plain.torque_nm, rtol=0, atol=1e-4)
     assert all(prepared[1:])
 
 

@@ -714,7 +714,8 @@ def cases(full: bool) -> list[Case]:
                 "frame_loss",
                 f"{pct} %",
                 EITHER if pct < 20 else DETECTED,
-                "a lost feedback frame is carried for <= 3 cycles and a lost command is held by the winch; "
+                "a lost feedback frame is left out of the estimate (the model predicts) for <= 3 cycles "
+                "and a lost command is held by the winch; "
                 "a winch silent 4 cycles, a winch whose watchdog tripped, a lost ARM are named and stopped "
                 "(a winch takes the TorqueCmd or SYNC after 2 lost ones, protocol 1.1: at 1 % a trip or a "
                 "silent winch comes about once in 48 min, at 5 % every ~12 s; a lost ARM is not resent)",
