@@ -140,8 +140,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     cfg = load_rig(args.rig)
     rrd = args.rrd or args.can_log.with_suffix(".rrd")
     try:
-        r = replay(cfg, args.can_log, rrd)
-    except FileNotFoundError as exc:
+        r = replay(cfg, args.can_log, rrd, args.step)
+    except (FileNotFoundError, ValueError) as exc:
         print(f"cdpr-hil: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     rejected = ", ".join(f"{k} {v}" for k, v in r.rejected.items()) or "none"
@@ -262,6 +262,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("replay", help="rebuild telemetry (.rrd) from a recorded CAN log")
     p.add_argument("can_log", type=Path, help="a python-can log (.log, .asc, .blf, ...)")
     p.add_argument("--rrd", type=Path, default=None, help="output (default: the log's name with .rrd)")
+    p.add_argument(
+        "--step",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the loop's control period (s), for a lockstep log (default: the log's timestamps)",
+    )
     _add_rig(p)
     p.set_defaults(func=_cmd_replay)
 

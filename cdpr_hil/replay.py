@@ -1,5 +1,6 @@
 """Rebuild telemetry from a recorded CAN log: encoder frames → forward-kinematics pose, torque frames →
-commanded torques, so a run on the real rig can be looked at later (``cdpr-hil replay``).
+commanded torques, so a run on the real rig can be looked at later (``cdpr-hil replay``). The pose is the
+loop's estimator's (its default settings), driven by the commands in the log.
 
 A cycle is one SYNC: its encoder answers (matched by ``sync_count``) give the pose, and the torque
 commands sent after it, until the next SYNC, are what the controller decided. Frames that do not decode
@@ -9,6 +10,7 @@ are counted, never guessed at. The encoders' homing convention is the loop's (ze
 from __future__ import annotations
 
 import collections
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,9 +18,11 @@ import can
 import numpy as np
 
 import firmware_protocol as fp
-from cdpr_hil import kinematics as kin
 from cdpr_hil import model
 from cdpr_hil.config import RigConfig
+from cdpr_hil.estimator import Estimator
+from cdpr_hil.hardware import Feedback
+from cdpr_hil.loop import LoopConfig
 from cdpr_hil.telemetry import CycleRecord, open_sink
 
 
@@ -33,7 +37,7 @@ class ReplayResult:
 
 
 def _cycles(log: Path, n: int, result: ReplayResult):
-    """Yield (t_s, counts, rates, torques) per SYNC whose feedback is complete."""
+    """Yield (t_s, SYNC count, counts, rates, torques) per SYNC whose feedback is complete."""
     t0 = None
     sync = None
     counts: dict[int, int] = {}
@@ -47,6 +51,7 @@ def _cycles(log: Path, n: int, result: ReplayResult):
             nodes = range(1, n + 1)
             return (
                 sync[1],
+                sync[0],
                 np.array([counts[i] for i in nodes]),
                 np.array([rates[i] for i in nodes]),
                 np.array([torques[i] for i in nodes]),
@@ -82,26 +87,45 @@ def _cycles(log: Path, n: int, result: ReplayResult):
         yield done
 
 
-def replay(cfg: RigConfig, log: str | Path, rrd: str | Path) -> ReplayResult:
-    """Decode ``log`` and write the rebuilt telemetry to ``rrd``."""
+def replay(cfg: RigConfig, log: str | Path, rrd: str | Path, step_s: float | None = None) -> ReplayResult:
+    """Decode ``log`` and write the rebuilt telemetry to ``rrd``.
+
+    ``step_s``: the loop's control period, for the estimator's prediction and the torque rates: the time
+    between two cycles is then their SYNC counts apart times it. Default: the log's timestamps, which are
+    right for a realtime run (the rig's) and not for a lockstep one (its SYNCs come as fast as it solves).
+    """
+    if step_s is not None and not (math.isfinite(step_s) and step_s > 0):
+        raise ValueError(f"the control period must be positive, got {step_s!r}")
     log = Path(log)
     if not log.is_file():
         raise FileNotFoundError(f"no CAN log at {log}")
     n = cfg.rig.n_winches
-    w = cfg.rig.winches_array
-    enc = kin.EncoderMap.homed(cfg)
-    bound = 50 * kin.quantisation_residual_bound_m(cfg)
+    nodes = tuple(range(1, n + 1))
+    # The loop's own estimator and settings, driven by the commands on the bus: the poses it saw.
+    lc = LoopConfig()
+    est = Estimator(cfg, lc.fk_residual_factor, accel_noise_mps2=lc.accel_noise_mps2)
     result = ReplayResult()
-    pos = np.asarray(cfg.home.position_m, dtype=float)
     prev_t, prev_torque = None, None
     nan3 = np.full(3, np.nan)
     sink = open_sink(rrd, cfg=cfg, recording_name=f"cdpr-hil replay {log.name}")
     with sink:
-        for t_s, counts, rates, torque in _cycles(log, n, result):
-            fk = kin.forward_kinematics(w, enc.lengths_m(counts), pos, residual_bound_m=bound)
-            if fk.converged:
-                pos = fk.position_m
-            vel = kin.velocity_from_rates(w, pos, enc.rates_mps(rates))
+        prev_count = None
+        for t_s, count, counts, rates, torque in _cycles(log, n, result):
+            if step_s is not None:
+                t_s = (
+                    0.0
+                    if prev_count is None
+                    else prev_t + step_s * ((count - prev_count) % fp.SYNC_COUNT_MODULUS)
+                )
+            prev_count = count
+            fb = Feedback(
+                0,
+                dict(zip(nodes, counts.tolist(), strict=True)),
+                dict(zip(nodes, rates.tolist(), strict=True)),
+            )
+            state, fk = est.update(fb, nodes, 0.0 if prev_t is None else t_s - prev_t)
+            est.drive(torque)
+            pos, vel = state[:3], state[3:]
             dt = (t_s - prev_t) if prev_t is not None else None
             rate = (torque - prev_torque) / dt if dt else np.zeros(n)
             if not fk.consistent:

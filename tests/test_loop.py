@@ -292,3 +292,39 @@ def test_the_dynamic_circle_flies_through_lost_feedback_near_the_winches_plane(c
     s = fly(cfg, OcpSpec.dynamic("circle"), Circle(), 1.5, RunOptions(faults=faults, signals=False))
     assert s["faults"] == [] and s["steps"] == 300, s["faults"]
     assert s["final_state"] == "IDLE"
+
+
+def test_a_replay_with_the_loops_period_sees_the_poses_the_loop_saw(cfg: RigConfig, tmp_path: Path) -> None:
+    """``cdpr-hil replay --step h`` runs the loop's estimator on the CAN log, driven by the logged commands:
+    over the flight its poses are the loop's own, to 10⁻³ of an encoder count (1e-11 m here; its filter
+    started at the first commanded cycle, the loop's with homing). A lockstep log's timestamps are not
+    its period: from them (no ``--step``) the poses were 0.45 mm off."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import fault_campaign as fc
+
+    from cdpr_hil.loop import State
+    from cdpr_hil.replay import replay
+
+    seen: list[np.ndarray] = []
+
+    def capture(rig, winches, loop) -> None:
+        update = loop.estimator.update
+
+        def recorded(fb, nodes, step_s):
+            state, fk = update(fb, nodes, step_s)
+            if loop.state == State.RUNNING:
+                seen.append(state[:3].copy())
+            return state, fk
+
+        loop.estimator.update = recorded
+
+    log = tmp_path / "ctl.log"
+    fc.fly_case(cfg, FAST, FigureEight(), 0.3, solver="rti", can_log=log, on_built=capture)
+    replayed = np.array(replay(cfg, log, tmp_path / "replay.rrd", step_s=FAST.step_s).positions_m)
+    flight = np.array(seen)
+    start = int(np.argmin(np.linalg.norm(replayed - flight[0], axis=1)))
+    np.testing.assert_allclose(replayed[start : start + len(flight)], flight, rtol=0, atol=1e-3 * 1.9e-5)
+    with pytest.raises(ValueError, match="positive"):
+        replay(cfg, log, tmp_path / "bad.rrd", step_s=0.0)
