@@ -318,6 +318,7 @@ class HilLoop:
         self._prepare_next = getattr(controller.backend, "prepare_next", None)
         self._next_step_prepared = False
         self._prepare_s = 0.0  # the longest recent preparation (decaying), for the "auto" timing
+        self._fk_residual_m = math.nan  # the last estimate's, for telemetry
 
     # ------------------------------------------------------------------------------------------ helpers
 
@@ -391,6 +392,7 @@ class HilLoop:
             self._drive_states = drive_states
             self.sink.log_winch_states(self._t(), [s.name if s else "SILENT" for s in drive_states])
         state, fk = self.estimator.update(fb, self.winches.nodes, self.h)
+        self._fk_residual_m = fk.rms_residual_m
         silent = [n for n, m in zip(self.winches.nodes, self.estimator.missing_cycles, strict=True) if m > 0]
         if any(self.estimator.missing_cycles > self.lc.max_missing_cycles):
             raise LoopFault(
@@ -580,6 +582,8 @@ class HilLoop:
                     feedback_latency_ms=latency * 1e3,
                     frames_rejected=self.winches.frames["rejected"],
                     fallback=fallback,
+                    fk_residual_mm=self._fk_residual_m * 1e3,
+                    position_std_mm=self.estimator.position_std_m * 1e3,
                 )
             )
             if fallback:

@@ -25,6 +25,8 @@ This module owns every entity path (see :class:`Paths`); the tree reads as the d
     plots/torque_rate/1..n, plots/torque_rate/limits   N·m/s
     plots/timing/{solve_ms,cycle_slack_ms,feedback_latency_ms}
     plots/health/{frames_rejected,fallback,telemetry_dropped}
+    plots/health/fk_residual_mm    the estimate's RMS cable-length residual (its fault bound: fk_residual)
+    plots/health/position_std_mm   the estimator's standard deviation of the position, x y z
     events                         TextLog: state changes and faults, with severity
     drives/1..n                    StateChange: each winch's drive state
 
@@ -100,6 +102,8 @@ class CycleRecord:
     feedback_latency_ms: float = math.nan  # age of the newest feedback frame when the cycle used it
     frames_rejected: int = 0  # cumulative since the start, so a dropped record loses no count
     fallback: bool = False  # the torque came from an earlier plan, not this cycle's solve
+    fk_residual_mm: float = math.nan  # the estimate's RMS cable-length residual
+    position_std_mm: np.ndarray | None = None  # (3,) the estimator's position standard deviation
 
 
 @dataclass(frozen=True)
@@ -168,6 +172,8 @@ class Paths:
     frames_rejected = "plots/health/frames_rejected"
     fallback = "plots/health/fallback"
     telemetry_dropped = "plots/health/telemetry_dropped"
+    fk_residual_mm = "plots/health/fk_residual_mm"
+    position_std_mm = "plots/health/position_std_mm"
     events = "events"
     drives = "drives"
 
@@ -231,6 +237,8 @@ def entity_paths(n_winches: int) -> list[str]:
         Paths.frames_rejected,
         Paths.fallback,
         Paths.telemetry_dropped,
+        Paths.fk_residual_mm,
+        Paths.position_std_mm,
         Paths.events,
         *(Paths.drive(i) for i in n),
     ]
@@ -803,6 +811,8 @@ class TelemetrySink:
             got = np.shape(getattr(r, name))
             if got != shape:
                 return f"{name} has shape {got}, expected {shape}"
+        if r.position_std_mm is not None and np.shape(r.position_std_mm) != (3,):
+            return f"position_std_mm has shape {np.shape(r.position_std_mm)}, expected (3,)"
         plan = r.plan_positions_m
         if plan is not None and (np.ndim(plan) != 2 or np.shape(plan)[1] < 3):
             return f"plan_positions_m has shape {np.shape(plan)}, expected (k, 3)"
@@ -843,6 +853,11 @@ class TelemetrySink:
         values[Paths.frames_rejected] = np.array([r.frames_rejected for r in batch], dtype=float)
         values[Paths.fallback] = np.array([r.fallback for r in batch], dtype=float)
         values[Paths.telemetry_dropped] = np.full(m, float(self._dropped))
+        values[Paths.fk_residual_mm] = np.array([r.fk_residual_mm for r in batch], dtype=float)
+        nan3 = (math.nan, math.nan, math.nan)
+        values[Paths.position_std_mm] = np.array(
+            [nan3 if r.position_std_mm is None else r.position_std_mm for r in batch], dtype=float
+        )
         self._scalars.send(self.recording, times, cycles, values, self._pause)
 
         # The 3D scene, decimated: a viewer redraws at most at screen rate.
@@ -940,8 +955,9 @@ class TelemetrySink:
         for i in range(n):
             series += [Paths.torque_of(i), Paths.tension_of(i), Paths.torque_rate_of(i)]
         series += [Paths.solve_ms, Paths.cycle_slack_ms, Paths.feedback_latency_ms]
-        series += [Paths.frames_rejected, Paths.fallback, Paths.telemetry_dropped]
+        series += [Paths.frames_rejected, Paths.fallback, Paths.telemetry_dropped, Paths.fk_residual_mm]
         widths = {path: 1 for path in series} | {path: 2 for path, _ in self._limit_rows}
+        widths[Paths.position_std_mm] = 3
         self._scalars = _ScalarTable(widths, self._series_per_send)
         rec.log(Paths.world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         rec.log(
@@ -988,6 +1004,8 @@ class TelemetrySink:
         style(Paths.frames_rejected, "frames rejected (total)", _PALETTE[4])
         style(Paths.fallback, "fallback", _LIMIT_RGBA)
         style(Paths.telemetry_dropped, "telemetry cycles dropped (total)", _PALETTE[5])
+        style(Paths.fk_residual_mm, "FK residual (RMS)", _PALETTE[0])
+        style(Paths.position_std_mm, ["σx", "σy", "σz"], [_PALETTE[0], _PALETTE[1], _PALETTE[2]])
         states = list(_DRIVE_STATE_RGBA)
         for i in range(n):
             rec.log(

@@ -356,3 +356,25 @@ def test_workspace_outline_lies_on_the_boundary(cfg: RigConfig) -> None:
 def test_view_refuses_a_missing_file(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="no such recording"):
         view(tmp_path / "missing.rrd")  # checked before any viewer is started
+
+
+def test_a_loop_run_records_the_estimates_health(tmp_path: Path, cfg: RigConfig) -> None:
+    """Over the bus, every flown cycle carries the estimate's length residual (under its fault bound) and
+    the estimator's position standard deviation (a few µm where the lengths pin the pose)."""
+    from cdpr_hil.app import RunOptions, fly
+    from cdpr_hil.kinematics import quantisation_residual_bound_m
+    from cdpr_hil.loop import LoopConfig
+
+    rrd = tmp_path / "loop.rrd"
+    s = fly(cfg, SPEC, FigureEight(), DURATION_S, RunOptions(rrd=rrd, signals=False))
+    assert s["faults"] == [] and s["steps"] == 20
+    data = read_rrd(rrd)
+    _, residual = rows(data[Paths.fk_residual_mm], "Scalars:scalars")
+    _, std = rows(data[Paths.position_std_mm], "Scalars:scalars")
+    assert len(residual) == len(std) == s["steps"]
+    residual_mm, std_mm = np.ravel(residual), np.array(std)
+    bound_mm = LoopConfig().fk_residual_factor * quantisation_residual_bound_m(cfg) * 1e3
+    assert np.all(np.isfinite(residual_mm))
+    # quantisation only: 19 µm counts, q/√12 ≈ 5.5 µm per cable
+    assert residual_mm.max() < 0.02 < bound_mm
+    assert std_mm.shape == (s["steps"], 3) and np.all((std_mm > 1e-3) & (std_mm < 0.02))
