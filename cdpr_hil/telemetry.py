@@ -462,7 +462,7 @@ def _state_name(state: object) -> str:
 class _ScalarTable:
     """Every time series of a batch as a few Arrow record batches, one column per entity.
 
-    ``send_columns`` costs ~0.1 ms of Python per entity whatever the row count, and there are 31 series
+    ``send_columns`` costs ~0.1 ms of Python per entity whatever the row count, and there are 33 series
     on a four-winch rig; one record batch carrying several entities (the entity path is in each column's
     ``rerun:*`` metadata, as rerun's own chunks carry it) costs ~2.5× less per batch. The series are split
     into groups of ``per_send`` so that each call holds the GIL for a short while only."""
