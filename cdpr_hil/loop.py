@@ -319,6 +319,7 @@ class HilLoop:
         self._next_step_prepared = False
         self._prepare_s = 0.0  # the longest recent preparation (decaying), for the "auto" timing
         self._fk_residual_m = math.nan  # the last estimate's, for telemetry
+        self._last_sync_s = math.nan  # when the last estimated cycle's SYNC went out (monotonic)
 
     # ------------------------------------------------------------------------------------------ helpers
 
@@ -391,7 +392,13 @@ class HilLoop:
         if drive_states != self._drive_states:
             self._drive_states = drive_states
             self.sink.log_winch_states(self._t(), [s.name if s else "SILENT" for s in drive_states])
-        state, fk = self.estimator.update(fb, self.winches.nodes, self.h)
+        # The estimator predicts over the time the winches' latches are apart: in realtime the SYNCs'
+        # spacing, which a skipped cycle (a missed deadline, a stall) makes a multiple of h.
+        step = self.h
+        if self.lc.clock == "realtime" and math.isfinite(self._last_sync_s) and math.isfinite(fb.sync_sent_s):
+            step = max(fb.sync_sent_s - self._last_sync_s, 0.0)
+        self._last_sync_s = fb.sync_sent_s
+        state, fk = self.estimator.update(fb, self.winches.nodes, step)
         self._fk_residual_m = fk.rms_residual_m
         silent = [n for n, m in zip(self.winches.nodes, self.estimator.missing_cycles, strict=True) if m > 0]
         if any(self.estimator.missing_cycles > self.lc.max_missing_cycles):

@@ -285,7 +285,7 @@ def test_the_dynamic_circle_flies_through_lost_feedback_near_the_winches_plane(c
     """2 % of the frames lost on the circle (18 m/s, 6 cm under the winches' plane): a winch whose answer
     is lost is left out of that cycle's estimate. Carried on its own rate instead (the loop's former
     estimate), its length no longer fit the others' and forward kinematics stopped converging
-    (``estimate_invalid`` after 0.76–2.4 s on seeds 1–4 of this run)."""
+    (``estimate_invalid`` after 0.76–3.25 s on seeds 1–5 of this run; seed 4 at 0.76 s)."""
     from cdpr_hil.goals import Circle
 
     faults = FaultConfig(frame_loss_fraction=0.02, seed=4)
@@ -328,3 +328,44 @@ def test_a_replay_with_the_loops_period_sees_the_poses_the_loop_saw(cfg: RigConf
     np.testing.assert_allclose(replayed[start : start + len(flight)], flight, rtol=0, atol=1e-3 * 1.9e-5)
     with pytest.raises(ValueError, match="positive"):
         replay(cfg, log, tmp_path / "bad.rrd", step_s=0.0)
+
+
+def test_in_realtime_the_estimate_predicts_over_the_time_the_syncs_are_apart(cfg: RigConfig) -> None:
+    """The estimator's prediction spans the time between the SYNCs whose answers it takes, not h: a solve
+    that stalls (here 1.2 periods once, under the winches' watchdog) or a skipped cycle puts them further
+    apart (at the dynamic circle's 18 m/s one period is 9 cm)."""
+    import sys
+    import time
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import fault_campaign as fc
+
+    from cdpr_hil.loop import State
+
+    spec = OcpSpec.aerial("no-jerk", horizon=10, step_s=0.02)
+    seen: list[tuple[str, float, float]] = []
+
+    def instrument(rig, winches, loop) -> None:
+        update, solve, calls = loop.estimator.update, loop.controller.step, [0]
+
+        def recorded(fb, nodes, step_s):
+            seen.append((loop.state.value, fb.sync_sent_s, step_s))
+            return update(fb, nodes, step_s)
+
+        def stalling(*args):
+            calls[0] += 1
+            if calls[0] == 11 and loop.state == State.RUNNING:
+                time.sleep(1.2 * spec.step_s)
+            return solve(*args)
+
+        loop.estimator.update = recorded
+        loop.controller.step = stalling
+
+    run = fc.fly_case(
+        cfg, spec, FigureEight(amplitude_m=0.05), 0.4, solver="rti", clock="realtime", on_built=instrument
+    )
+    assert run.summary["final_state"] == "IDLE" and run.summary["faults"] == [], run.summary["faults"]
+    flown = [(sent, step) for state, sent, step in seen if state == "RUNNING"]
+    for (before, _), (sent, step) in zip(flown, flown[1:], strict=False):
+        assert step == sent - before
+    assert max(step for _, step in flown[1:]) > 1.25 * spec.step_s
