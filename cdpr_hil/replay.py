@@ -1,6 +1,6 @@
-"""Rebuild telemetry from a recorded CAN log: encoder frames → forward-kinematics pose, torque frames →
-commanded torques, so a run on the real rig can be looked at later (``cdpr-hil replay``). The pose is the
-loop's estimator's (its default settings), driven by the commands in the log.
+"""Rebuild telemetry from a recorded CAN log: encoder frames → the estimated pose, torque frames →
+commanded torques, so a run on the real rig can be looked at later (``cdpr-hil replay``). The estimate is
+the loop's own (:mod:`cdpr_hil.estimator`, its default settings), driven by the commands in the log.
 
 A cycle is one SYNC: its encoder answers (matched by ``sync_count``) give the pose, and the torque
 commands sent after it, until the next SYNC, are what the controller decided. Frames that do not decode
@@ -143,6 +143,8 @@ def replay(cfg: RigConfig, log: str | Path, rrd: str | Path, step_s: float | Non
                     tension_n=torque / cfg.rig.winch_radius_m,
                     torque_rate_nmps=rate,
                     jerk_mps3=model.jerk(cfg, pos, vel, torque, rate),
+                    fk_residual_mm=fk.rms_residual_m * 1e3,
+                    position_std_mm=est.position_std_m * 1e3,
                 )
             )
             result.positions_m.append(pos.copy())
