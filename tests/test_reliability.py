@@ -130,6 +130,23 @@ def test_a_realtime_trial_disturbed_before_its_fault_is_flown_again(
 
     monkeypatch.setattr(fc, "_run_loop_case", after_injection)
     assert not fc.run_case(case, cfg_module, tmp_path)["passed"] and len(calls) == 1
+
+    # After the injection but on a gap the injected delay was not in (the bus says so): flown again.
+    stalls = []
+
+    def stalled_elsewhere(*args, **kwargs) -> dict:
+        stalls.append(1)
+        gap = "a 62 ms gap between commands that the injected delay was not in" if len(stalls) == 1 else None
+        row = {"detected": ["winch_fault"], "t_detect_ms": 178.0, "fault_detail": "winch 1 reports FAULT"}
+        return row | {"problems": ["x"], "passed": False, "_stall_elsewhere": gap}
+
+    monkeypatch.setattr(fc, "_run_loop_case", stalled_elsewhere)
+    row = fc.run_case(case, cfg_module, tmp_path)
+    assert len(stalls) == 2 and "_stall_elsewhere" not in row
+    assert row["discarded_trials"] == [
+        "trial 1: winch_fault after a 62 ms gap between commands that the injected delay was not in "
+        "(winch 1 reports FAULT)"
+    ]
     monkeypatch.setattr(fc, "_run_loop_case", always_disturbed)
     assert fc.run_case(BASELINE, cfg_module, tmp_path)["discarded_trials"] == []
 
@@ -410,3 +427,18 @@ def test_the_quick_matrix_covers_every_fault_of_the_issue() -> None:
     assert loss == [1.0, 5.0, 20.0]
     assert max(c.faults.latency_s + c.faults.jitter_s for c in fc.cases(True)) == pytest.approx(2 * H)
     assert np.isfinite(fc.safe_bound_cycles(RigConfig(), fc.campaign_loop_config("lockstep"), H))
+
+
+def test_a_watchdog_gap_is_the_injected_delays_only_if_the_delay_was_in_it(tmp_path: Path) -> None:
+    """``stall_elsewhere`` reads the controller's CAN log: commands every 20 ms, one 62 ms gap."""
+    log = tmp_path / "ctl.log"
+    times = [1000.0 + 0.02 * k for k in range(10)] + [1000.0 + 0.18 + 0.062 + 0.02 * k for k in range(5)]
+    with can.Logger(str(log)) as logger:
+        for t in times:
+            frame = fp.encode(fp.TorqueCommand(node=1, torque_nm=1.0))
+            frame.timestamp = t
+            logger.on_message_received(frame)
+    gap_start = times[9]
+    assert fc.stall_elsewhere(log, [(gap_start + 0.01, gap_start + 0.025)]) is None  # the delay made it
+    assert "62 ms gap" in fc.stall_elsewhere(log, [(1000.05, 1000.065)])  # the delay was earlier
+    assert fc.stall_elsewhere(log, []) is not None

@@ -324,6 +324,7 @@ class _Wrapped:
         self.inner = IpoptBackend(ocp, **options)
         self.name = f"{self.kind}({self.inner.name})"
         self.calls = 0
+        self.delays_wall_s: list[tuple[float, float]] = []  # SlowBackend: when each injected delay ran
 
     kind = "wrapped"
 
@@ -358,7 +359,9 @@ class SlowBackend(_Wrapped):
     def alter(self, result: SolveResult, hit: bool) -> SolveResult:
         if not hit:
             return result
+        start = time.time()  # the CAN log's clock: which gap between commands this overrun made
         time.sleep(self.delay_s)
+        self.delays_wall_s.append((start, time.time()))
         return replace(result, solve_s=result.solve_s + self.delay_s)
 
 
@@ -1013,7 +1016,8 @@ And by the row's expectation:
 
 A realtime trial that faults before its fault went in (the shared machine stalled it past a watchdog)
 says nothing about that fault: it is discarded, named in the report, and the row flown again, at most 3
-trials in all.
+trials in all. So is a harmless overrun's trial whose watchdog tripped on a gap between two commands
+that the injected delay was not in (the CAN log shows where it was).
 
 A row marked **gap** is a known shortcoming: it is expected to fail the criteria above and the report
 says how to fix it; tests/test_reliability.py holds it as a strict xfail.
@@ -1300,24 +1304,41 @@ def run_case(case: Case, cfg: RigConfig, work: Path, baseline: dict | None = Non
     before the injection (another job stalls the process past a winch's 50 ms watchdog): the loop then
     rightly stops, but the trial says nothing about the injected fault, so it is discarded and the row
     flown again, at most :data:`REALTIME_TRIALS` times in all. The discarded trials are named in the row
-    (``discarded_trials``); a fault at or after the injection is never retried."""
+    (``discarded_trials``). A fault after the injection is retried only where the bus shows another cause:
+    a harmless overrun's trial whose watchdog tripped on a gap between commands that the injected delay
+    was not in (:func:`stall_elsewhere`)."""
     if case.runner == "two_process_kill":
         return run_kill_case(case, cfg, work)
     discarded: list[str] = []
     while True:
         row = _run_loop_case(case, cfg, work, baseline)
-        if case.clock != "realtime" or not _disturbed_before_injection(row):
+        if case.clock != "realtime" or not (_disturbed_before_injection(row) or row.get("_stall_elsewhere")):
             break
-        discarded.append(
-            f"trial {len(discarded) + 1}: {row['detected'][0]} {-row['t_detect_ms']:.0f} ms before the "
-            f"injection ({row['fault_detail']})"
-        )
+        if _disturbed_before_injection(row):
+            why = f"{row['detected'][0]} {-row['t_detect_ms']:.0f} ms before the injection"
+        else:
+            why = f"{row['detected'][0]} after {row['_stall_elsewhere']}"
+        discarded.append(f"trial {len(discarded) + 1}: {why} ({row['fault_detail']})")
         if len(discarded) == REALTIME_TRIALS:
             row["problems"].append(f"every realtime trial was disturbed before the injection: {discarded}")
             row["passed"] = False
             break
     row["discarded_trials"] = discarded
+    row.pop("_stall_elsewhere", None)
     return row
+
+
+def stall_elsewhere(can_log: Path, delays_wall_s: list[tuple[float, float]]) -> str | None:
+    """The first gap between two torque commands longer than the winches' watchdog, if none of the
+    injected delays fell in it: the trip was then a stall of this machine, not the injected overrun."""
+    sent = [f.timestamp for f in can.LogReader(str(can_log)) if f.arbitration_id == min(TORQUE_IDS)]
+    for before, after in zip(sent, sent[1:], strict=False):
+        if after - before > fp.WATCHDOG_S:
+            if any(d0 < after and d1 > before for d0, d1 in delays_wall_s):
+                return None
+            gap_ms = (after - before) * 1e3
+            return f"a {gap_ms:.0f} ms gap between commands that the injected delay was not in"
+    return None
 
 
 def _disturbed_before_injection(row: dict) -> bool:
@@ -1335,6 +1356,7 @@ def _run_loop_case(case: Case, cfg: RigConfig, work: Path, baseline: dict | None
         hook = _bus_off_hook(case.bus_off_step)
     elif case.forged_disarm_step is not None:
         hook, seed = _forged_disarm_hook(case.forged_disarm_step), 1
+    backends: list = []
     with stderr_to(work / f"{name}.stderr"):
         run = fly_case(
             cfg,
@@ -1349,8 +1371,12 @@ def _run_loop_case(case: Case, cfg: RigConfig, work: Path, baseline: dict | None
             rrd=rrd,
             hook=hook,
             noise_seed=seed,
+            on_built=lambda rig, winches, loop: backends.append(loop.controller.backend),
         )
     row = evaluate(case, run, cfg, baseline)
+    delays = getattr(backends[0], "delays_wall_s", None) if backends else None
+    if case.clock == "realtime" and case.expect == HARMLESS and row["detected"] and delays:
+        row["_stall_elsewhere"] = stall_elsewhere(can_log, delays)
     row["_errors"] = true_tracking_error(run, case.spec.step_s)
     if case.bus_off_step is not None and case.clock == "lockstep":
         with stderr_to(work / f"{name}.stderr"):
