@@ -1760,7 +1760,7 @@ def markdown(doc: dict) -> str:
         "",
         *(f"- {r['fault']} {r['level']}: {p}" for r in doc["rows"] for p in r.get("problems", [])),
         "",
-        "## Realtime trials discarded (disturbed before the injection, or by a stall the fault did not make; flown again)",
+        "## Realtime trials discarded (a stall, not their fault, tripped them; flown again)",
         "",
         *(f"- {r['fault']} {r['level']}: {t}" for r in doc["rows"] for t in r.get("discarded_trials", [])),
         "",
