@@ -1320,7 +1320,7 @@ def run_case(case: Case, cfg: RigConfig, work: Path, baseline: dict | None = Non
             why = f"{row['detected'][0]} after {row['_stall_elsewhere']}"
         discarded.append(f"trial {len(discarded) + 1}: {why} ({row['fault_detail']})")
         if len(discarded) == REALTIME_TRIALS:
-            row["problems"].append(f"every realtime trial was disturbed before the injection: {discarded}")
+            row["problems"].append(f"every realtime trial was disturbed apart from its fault: {discarded}")
             row["passed"] = False
             break
     row["discarded_trials"] = discarded
