@@ -186,10 +186,7 @@ class Estimator:
             converged = converged and all(math.isfinite(v) for v in p)
         else:
             p, r, units, iterations, converged = p_pred, [math.nan] * len(lengths), [], 0, False
-        rms = math.sqrt(sum(ri * ri for ri in r) / len(r))
-        fk = kin.FkResult(
-            np.array(p), -np.array(r), rms, iterations, converged, converged and rms <= self.bound_m
-        )
+        fk = kin.fk_result(p, r, iterations, converged, self.bound_m)
         self.last_fk = fk
         if not converged:
             # The loop stops on this; the state it reports is the prediction's.

@@ -191,8 +191,16 @@ def forward_kinematics(
         max_iterations,
         prior,
     )
+    return fk_result(x, r, it, converged, residual_bound_m)
+
+
+def fk_result(
+    x: list[float], r: list[float], iterations: int, converged: bool, residual_bound_m: float
+) -> FkResult:
+    """The :class:`FkResult` of a :func:`solve_pose` outcome (``r``: model − measured lengths)."""
     rms = math.sqrt(sum(ri * ri for ri in r) / len(r)) if r else 0.0
-    return FkResult(np.array(x), -np.array(r), rms, it, converged, converged and rms <= residual_bound_m)
+    consistent = converged and rms <= residual_bound_m
+    return FkResult(np.array(x), -np.array(r), rms, iterations, converged, consistent)
 
 
 def solve_pose(

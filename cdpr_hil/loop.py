@@ -318,7 +318,6 @@ class HilLoop:
         self._prepare_next = getattr(controller.backend, "prepare_next", None)
         self._next_step_prepared = False
         self._prepare_s = 0.0  # the longest recent preparation (decaying), for the "auto" timing
-        self._fk_residual_m = math.nan  # the last estimate's, for telemetry
         self._last_sync_s = math.nan  # when the last estimated cycle's SYNC went out (monotonic)
 
     # ------------------------------------------------------------------------------------------ helpers
@@ -399,7 +398,6 @@ class HilLoop:
             step = max(fb.sync_sent_s - self._last_sync_s, 0.0)
         self._last_sync_s = fb.sync_sent_s
         state, fk = self.estimator.update(fb, self.winches.nodes, step)
-        self._fk_residual_m = fk.rms_residual_m
         silent = [n for n, m in zip(self.winches.nodes, self.estimator.missing_cycles, strict=True) if m > 0]
         if any(self.estimator.missing_cycles > self.lc.max_missing_cycles):
             raise LoopFault(
@@ -589,7 +587,7 @@ class HilLoop:
                     feedback_latency_ms=latency * 1e3,
                     frames_rejected=self.winches.frames["rejected"],
                     fallback=fallback,
-                    fk_residual_mm=self._fk_residual_m * 1e3,
+                    fk_residual_mm=self.estimator.last_fk.rms_residual_m * 1e3,
                     position_std_mm=self.estimator.position_std_m * 1e3,
                 )
             )

@@ -123,10 +123,10 @@ def replay(cfg: RigConfig, log: str | Path, rrd: str | Path, step_s: float | Non
                 dict(zip(nodes, counts.tolist(), strict=True)),
                 dict(zip(nodes, rates.tolist(), strict=True)),
             )
-            state, fk = est.update(fb, nodes, 0.0 if prev_t is None else t_s - prev_t)
+            dt = (t_s - prev_t) if prev_t is not None else None
+            state, fk = est.update(fb, nodes, dt or 0.0)
             est.drive(torque)
             pos, vel = state[:3], state[3:]
-            dt = (t_s - prev_t) if prev_t is not None else None
             rate = (torque - prev_torque) / dt if dt else np.zeros(n)
             if not fk.consistent:
                 sink.log_event(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import can
@@ -15,6 +16,9 @@ from cdpr_hil.config import RigConfig
 from cdpr_hil.goals import FigureEight
 from cdpr_hil.ocp import OcpSpec
 from cdpr_hil.rig_sim import EncoderJump, FaultConfig, SilentNode, Slip
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+import fault_campaign as fc  # noqa: E402 - the campaign's harness: the same run as app.fly
 
 FAST = OcpSpec.aerial("no-jerk", horizon=30)
 
@@ -299,11 +303,6 @@ def test_a_replay_with_the_loops_period_sees_the_poses_the_loop_saw(cfg: RigConf
     over the flight its poses are the loop's own, to 10⁻³ of an encoder count (1e-11 m here; its filter
     started at the first commanded cycle, the loop's with homing). A lockstep log's timestamps are not
     its period: from them (no ``--step``) the poses were 0.45 mm off."""
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-    import fault_campaign as fc
-
     from cdpr_hil.loop import State
     from cdpr_hil.replay import replay
 
@@ -334,11 +333,7 @@ def test_in_realtime_the_estimate_predicts_over_the_time_the_syncs_are_apart(cfg
     """The estimator's prediction spans the time between the SYNCs whose answers it takes, not h: a solve
     that stalls (here 1.2 periods once, under the winches' watchdog) or a skipped cycle puts them further
     apart (at the dynamic circle's 18 m/s one period is 9 cm)."""
-    import sys
     import time
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-    import fault_campaign as fc
 
     from cdpr_hil.loop import State
 
