@@ -1,4 +1,4 @@
-"""``cdpr-hil build``: compile the real-time solver's model functions ahead of the first run.
+"""``cdpr-hil build``: compile the real-time solver's model functions and QP solver ahead of the first run.
 
 What is compiled depends on the rig, the variant, its weights, the horizon and the step (they are constants
 in the generated code), so a build is per controller. Entries are cached on disk (:mod:`cdpr_hil.codegen`,
@@ -47,16 +47,22 @@ def build_specs(
     cfg: RigConfig, specs: list[tuple[str, OcpSpec]], log: Callable[[str], None] = print
 ) -> list[tuple[OcpSpec, str, bool]]:
     """Make sure every function of every spec is in the cache; returns (spec, function, built now)."""
+    from cdpr_hil import riccati
     from cdpr_hil.rti import stage_functions
 
     done: list[tuple[OcpSpec, str, bool]] = []
     for label, spec in specs:
         t0 = time.perf_counter()
         built_any = False
-        for fn in stage_functions(Ocp(cfg, spec)):
+        ocp = Ocp(cfg, spec)
+        for fn in stage_functions(ocp):
             _, built = codegen.ensure(fn, lambda msg: log(f"  {msg}"))
             done.append((spec, fn.name(), built))
             built_any |= built
+        # the QP solver, compiled for the QP's sizes (shared by every controller of those sizes)
+        path, built = riccati.ensure(*riccati.sizes_of(ocp), log=lambda msg: log(f"  {msg}"))
+        done.append((spec, path.parent.name.rsplit("-", 1)[0], built))
+        built_any |= built
         what = "built" if built_any else "up to date"
         log(
             f"{label} (N = {spec.horizon}, h = {spec.step_s * 1e3:g} ms): {what} "

@@ -79,13 +79,16 @@ def _source(fn: ca.Function) -> str:
         return (Path(tmp) / name).read_text()
 
 
+def _key(source: str, flags: Sequence[str]) -> str:
+    compiler = _compiler_identity(_compiler())
+    text = "\n".join([GENERATOR_VERSION, ca.__version__, compiler, " ".join(flags), source])
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
 def entry_for(fn: ca.Function) -> tuple[Path, str, str]:
     """(cache directory of ``fn``, its key, its C source)."""
     source = _source(fn)
-    key_text = "\n".join(
-        [GENERATOR_VERSION, ca.__version__, _compiler_identity(_compiler()), " ".join(COMPILER_FLAGS), source]
-    )
-    key = hashlib.sha256(key_text.encode()).hexdigest()[:24]
+    key = _key(source, COMPILER_FLAGS)
     return cache_dir() / f"{fn.name()}-{key}", key, source
 
 
@@ -131,19 +134,36 @@ def compiled(fn: ca.Function, log: Log | None = None) -> ca.Function:
 
 def build(fn: ca.Function, entry: Path, key: str, source: str, log: Log | None = None) -> Path:
     """Compile into a temporary directory, then move it into place, so a crash never leaves half an entry."""
+    return _build(fn.name(), source, COMPILER_FLAGS, entry, key, log)
+
+
+def ensure_source(name: str, source: str, flags: Sequence[str], log: Log | None = None) -> tuple[Path, bool]:
+    """(the shared library of a hand-written C ``source`` compiled with ``flags`` besides ``-fPIC -shared``,
+    whether it was built now), through the same cache as the generated functions: keyed by the source, the
+    flags, the compiler and the versions, checked by its manifest, built when missing or invalid."""
+    flags = ("-fPIC", "-shared", *flags)
+    key = _key(source, flags)
+    entry = cache_dir() / f"{name}-{key}"
+    built = not _valid(entry, key)
+    if built:
+        _build(name, source, flags, entry, key, log)
+    return entry / f"{name}.so", built
+
+
+def _build(name: str, source: str, flags: Sequence[str], entry: Path, key: str, log: Log | None) -> Path:
     log = log or _default_log
     entry.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    log(f"cdpr-hil: compiling {fn.name()} (once per rig and controller; cached in {entry.parent}) ...")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{fn.name()}-", dir=entry.parent))
+    log(f"cdpr-hil: compiling {name} (once per rig and controller; cached in {entry.parent}) ...")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=entry.parent))
     try:
-        c_file = tmp / f"{fn.name()}.c"
+        c_file = tmp / f"{name}.c"
         c_file.write_text(source)
-        lib = tmp / f"{fn.name()}.so"
-        cmd = [_compiler(), *COMPILER_FLAGS, str(c_file), "-o", str(lib), "-lm"]
+        lib = tmp / f"{name}.so"
+        cmd = [_compiler(), *flags, str(c_file), "-o", str(lib), "-lm"]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
-            raise RuntimeError(f"compiling {fn.name()} failed ({' '.join(cmd)}):\n{proc.stderr[-2000:]}")
+            raise RuntimeError(f"compiling {name} failed ({' '.join(cmd)}):\n{proc.stderr[-2000:]}")
         manifest = {
             "key": key,
             "library": lib.name,
@@ -166,7 +186,7 @@ def build(fn: ca.Function, entry: Path, key: str, source: str, log: Log | None =
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-    log(f"cdpr-hil: compiled {fn.name()} in {time.perf_counter() - t0:.1f} s")
+    log(f"cdpr-hil: compiled {name} in {time.perf_counter() - t0:.1f} s")
     return entry
 
 

@@ -105,6 +105,7 @@ from cdpr_hil import codegen
 from cdpr_hil.hpipm import OcpQpDims, OcpQpSolver, SolveStats
 from cdpr_hil.nmpc import _SLACK_L2, Plan, SolveResult
 from cdpr_hil.ocp import Ocp
+from cdpr_hil.riccati import RiccatiQpSolver
 
 # HPIPM's μ₀ in every preset but robust: a slack's multiplier starts at μ₀/1, so an L1 weight of μ₀ per scaled
 # unit is where it ends at an inactive soft constraint.
@@ -317,6 +318,7 @@ class RtiBackend:
         tol_ineq: float = 1e-6,
         tol_comp: float = 1e-5,
         condensing_block: int | None = None,
+        qp_solver: str = "hpipm",
         qp_options: dict[str, object] | None = None,
         log: Callable[[str], None] | None = None,
     ) -> None:
@@ -357,15 +359,34 @@ class RtiBackend:
             nsg=[soft_path.size] * n_stages + [0],
         )
         level = {"hot": "hot", "primal": "primal", "cold": False}[warm_start]
-        self.qp = qp = OcpQpSolver(
-            dims,
-            mode=mode,
-            iter_max=iter_max,
-            warm_start=level,
-            condensing_block=condensing_block,
-            **self._tols,  # type: ignore[arg-type]
-            **(qp_options or {}),  # type: ignore[arg-type]
-        )
+        self.qp_solver = qp_solver
+        qp: OcpQpSolver | RiccatiQpSolver
+        if qp_solver == "riccati":
+            if advanced_step or condensing_block is not None:
+                raise ValueError(
+                    "qp_solver 'riccati' has no tangential predictor or partial condensing: use hpipm"
+                )
+            qp = RiccatiQpSolver(
+                dims,
+                iter_max=iter_max,
+                warm_start=level,
+                log=log,
+                **self._tols,
+                **(qp_options or {}),  # type: ignore[arg-type]
+            )
+        elif qp_solver == "hpipm":
+            qp = OcpQpSolver(
+                dims,
+                mode=mode,
+                iter_max=iter_max,
+                warm_start=level,
+                condensing_block=condensing_block,
+                **self._tols,  # type: ignore[arg-type]
+                **(qp_options or {}),  # type: ignore[arg-type]
+            )
+        else:
+            raise ValueError(f"qp_solver must be 'hpipm' or 'riccati', got {qp_solver!r}")
+        self.qp = qp
 
         # Constant data: indices, boxes (scaled), penalties (scaled, see QpScaling).
         dxb = sc.state[ocp.x_box_idx]
@@ -380,9 +401,9 @@ class RtiBackend:
             idxs: list[int] = []
             lin: list[float] = []
             quad: list[float] = []
-            if k > 0:  # constraint order in a stage: [u boxes | x boxes | general]
+            if k > 0:  # constraint order in a stage: [u boxes | x boxes | general]; stage N has no u boxes
                 for i in soft_x:
-                    idxs.append(nu + int(i))
+                    idxs.append((nu if k < n_stages else 0) + int(i))
                     lin.append(sc.cost * ocp.x_slack_weight[i] * dxb[i])
                     quad.append(sc.cost * 2.0 * _SLACK_L2 * dxb[i] ** 2)
             if k < n_stages:

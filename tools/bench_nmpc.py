@@ -319,6 +319,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="RTI: HPIPM's partial condensing into blocks of B stages (default: the backend's; 0: none)",
     )
     parser.add_argument(
+        "--qp-solver",
+        choices=["hpipm", "riccati"],
+        default=None,
+        help="RTI: the QP solver (default: the backend's; see cdpr_hil.riccati)",
+    )
+    parser.add_argument(
         "--variant",
         action="append",
         metavar="LABEL=JSON",
@@ -370,6 +376,8 @@ def run(args: argparse.Namespace) -> int:
                     options.update(advanced_step=True, predict_goal_changes=args.predict_goal_changes)
                 if args.condensing_block is not None:
                     options["condensing_block"] = args.condensing_block or None
+                if args.qp_solver is not None:
+                    options["qp_solver"] = args.qp_solver
             r = fly(cfg, case, method, dur, args.plant, split=not args.no_split, options=options)
             results[name][method] = report(cfg, case, r)
             print(f"  {name} {method}: {dur:g} s in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
@@ -400,6 +408,7 @@ def run(args: argparse.Namespace) -> int:
                 "advanced_step": bool(args.advanced_step),
                 "predict_goal_changes": bool(args.predict_goal_changes),
                 "condensing_block": args.condensing_block,
+                "qp_solver": args.qp_solver,
                 "targets_p99_ms": TARGET_P99_MS,
             },
             "cases": results,
