@@ -293,7 +293,9 @@ class RtiBackend:
     ``advanced_step`` and ``predict_goal_changes``: see the module docstring (they act only when the
     caller runs :meth:`prepare_next` after each command).
     ``condensing_block``: the QP's partial condensing into blocks of that many stages (see the module
-    docstring; ``None``, the default: the IPM on the full-space QP). ``qp_options``: further
+    docstring; ``None``, the default: the IPM on the full-space QP). ``qp_solver``: ``"hpipm"`` (the
+    default) or ``"riccati"`` (:mod:`cdpr_hil.riccati`, compiled for the QP's sizes: half HPIPM's cost
+    per iteration here, no advanced step or condensing; README, *Benchmarks*). ``qp_options``: further
     :class:`~cdpr_hil.hpipm.OcpQpSolver` keywords (``ric_alg``, ``pred_corr``, ``split_step``,
     ``lam0_min``, ``t0_min``, ``mu0``, ...), for experiments.
     """
