@@ -61,7 +61,7 @@ def build_specs(
             built_any |= built
         # the QP solver, compiled for the QP's sizes (shared by every controller of those sizes)
         path, built = riccati.ensure(*riccati.sizes_of(ocp), log=lambda msg: log(f"  {msg}"))
-        done.append((spec, path.parent.name.rsplit("-", 1)[0], built))
+        done.append((spec, path.stem, built))
         built_any |= built
         what = "built" if built_any else "up to date"
         log(

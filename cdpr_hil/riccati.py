@@ -55,36 +55,15 @@ _P = ctypes.c_void_p
 _D = ctypes.c_double
 
 
+# The C struct's pointers, in its order (riccati_ipm.c, ripm_qp); the constructor fills them by name.
+_QP_FIELDS = (
+    "A", "B", "b", "Q", "S", "R", "q", "r", "C", "D", "lg", "ug", "lbu", "ubu", "lbx", "ubx", "idxbx",
+    "mask_l", "mask_u", "soft", "Zl", "Zu", "zl", "zu",
+)  # fmt: skip
+
+
 class _Qp(ctypes.Structure):
-    _fields_ = [("N", ctypes.c_int)] + [
-        (name, _P)
-        for name in (
-            "A",
-            "B",
-            "b",
-            "Q",
-            "S",
-            "R",
-            "q",
-            "r",
-            "C",
-            "D",
-            "lg",
-            "ug",
-            "lbu",
-            "ubu",
-            "lbx",
-            "ubx",
-            "idxbx",
-            "mask_l",
-            "mask_u",
-            "soft",
-            "Zl",
-            "Zu",
-            "zl",
-            "zu",
-        )  # fmt: skip
-    ]
+    _fields_ = [("N", ctypes.c_int)] + [(name, _P) for name in _QP_FIELDS]
 
 
 class _Iter(ctypes.Structure):
@@ -95,19 +74,10 @@ class _Arg(ctypes.Structure):
     _fields_ = [
         (name, _D)
         for name in (
-            "tol_stat",
-            "tol_eq",
-            "tol_ineq",
-            "tol_comp",
-            "mu0",
-            "alpha_min",
-            "tau",
-            "lam_min",
-            "t_min",
-            "reg",
-            "thr0",
-        )  # fmt: skip
-    ] + [("iter_max", ctypes.c_int), ("warm", ctypes.c_int)]
+            "tol_stat", "tol_eq", "tol_ineq", "tol_comp", "mu0", "alpha_min", "tau", "lam_min", "t_min",
+            "reg", "thr0",
+        )
+    ] + [("iter_max", ctypes.c_int), ("warm", ctypes.c_int)]  # fmt: skip
 
 
 class _Stat(ctypes.Structure):
@@ -234,7 +204,8 @@ class RiccatiQpSolver:
         self._exists[:N, :nu] = 1.0
         self._exists[1:, nu : nu + nbx] = 1.0
         self._exists[:N, nu + nbx :] = 1.0
-        self._finite = {"l": np.ones((n1, nc)), "u": np.ones((n1, nc))}
+        # a row shifts into the stage before only where it exists in both
+        self._shifts = (self._exists[1:] * self._exists[:-1]) > 0
         self._mask = {"l": self._exists.copy(), "u": self._exists.copy()}
         self._soft = np.zeros((n1, nc))
         self._slack = {name: np.zeros((n1, nc)) for name in _SLACK_FIELDS}
@@ -262,14 +233,15 @@ class RiccatiQpSolver:
         def ptr(a: np.ndarray) -> int:
             return a.ctypes.data if a.size else dummy.ctypes.data
 
-        self._qp = _Qp(N, *[ptr(self._data[f]) for f in ("A", "B", "b", "Q", "S", "R", "q", "r", "C", "D")])
-        for f in ("lg", "ug", "lbu", "ubu", "lbx", "ubx"):
-            setattr(self._qp, f, ptr(self._data[f]))
-        self._qp.idxbx = ptr(self._idxbx)
-        self._qp.mask_l, self._qp.mask_u = ptr(self._mask["l"]), ptr(self._mask["u"])
-        self._qp.soft = ptr(self._soft)
-        for f in _SLACK_FIELDS:
-            setattr(self._qp, f, ptr(self._slack[f]))
+        arrays = {
+            **self._data,
+            "idxbx": self._idxbx,
+            "mask_l": self._mask["l"],
+            "mask_u": self._mask["u"],
+            "soft": self._soft,
+            **self._slack,
+        }
+        self._qp = _Qp(N, *[ptr(arrays[f]) for f in _QP_FIELDS])
         self._iter = _Iter(
             *[ptr(a) for a in (self._u, self._x, self._pi, self._sl, self._su, self._lam, self._t)]
         )
@@ -327,16 +299,15 @@ class RiccatiQpSolver:
         block, side = _BOUND_OF[field]
         first = (0, self.nu, self.nu + self.nbx)[block]
         width = (self.nu, self.nbx, self.ng)[block]
-        data = self._data[field]
-        v = np.broadcast_to(np.asarray(value, dtype=float), (len(stages), width)) if width else None
-        if v is None:
+        if not width:
             return
+        data = self._data[field]
+        v = np.broadcast_to(np.asarray(value, dtype=float), (len(stages), width))
         if np.isnan(v).any():
             raise ValueError(f"field {field}: NaN bound")
         finite = np.isfinite(v)
         idx = np.asarray(stages)
         data[idx] = np.where(finite, v, 0.0)
-        self._finite[side][idx, first : first + width] = finite
         self._mask[side][idx, first : first + width] = finite * self._exists[idx, first : first + width]
 
     def set(self, field: str, stage: int | Iterable[int] | None, value: npt.ArrayLike) -> None:
@@ -430,19 +401,17 @@ class RiccatiQpSolver:
         self._guess_valid = False
         self._primal_start = False
 
-    def solve(self, *, iter_max: int | None = None, raise_on_failure: bool = False) -> int:
+    def solve(self, *, iter_max: int | None = None) -> int:
         """Solve; return the status (0 converged, 1 iteration limit, 2 step too short, 3 NaN)."""
         if self._soft_dirty:
             self._update_soft()
         cap = self._iter_max if iter_max is None else min(int(iter_max), self._iter_max)
-        hot = self._guess_valid and self._warm_level == "hot"
-        warm = (
-            1
-            if self._primal_start or (self._guess_valid and self._warm_level == "primal")
-            else 3
-            if hot
-            else 0
-        )
+        if self._primal_start or (self._guess_valid and self._warm_level == "primal"):
+            warm = 1  # the C code's start codes, HPIPM's: 1 primal, 3 hot, 0 cold
+        elif self._guess_valid and self._warm_level == "hot":
+            warm = 3
+        else:
+            warm = 0
         self._primal_start = False
         self._arg.iter_max, self._arg.warm = cap, warm
         t0 = time.perf_counter()
@@ -462,8 +431,6 @@ class RiccatiQpSolver:
             refresh_s=0.0,
             warm_started=warm > 0,
         )
-        if status != 0 and raise_on_failure:
-            raise RuntimeError(f"QP not solved: {self.stats.status_name} after {st.iter} iterations")
         return status
 
     def x_traj(self, first: int = 0) -> np.ndarray:
@@ -474,9 +441,6 @@ class RiccatiQpSolver:
 
     def u_traj(self) -> np.ndarray:
         return self._u[: self.dims.N]
-
-    def pi_traj(self) -> np.ndarray:
-        return self._pi.copy()
 
     def lam(self, stage: int) -> dict[str, np.ndarray]:
         """The multipliers of a stage's rows, by HPIPM's names (lbu, lbx, lg, ubu, ubx, ug)."""
@@ -522,7 +486,7 @@ class RiccatiQpSolver:
         self._u[:-2] = self._u[1:-1]
         self._x[1:-1] = self._x[2:]
         self._pi[:-1] = self._pi[1:]
-        both = (self._exists[1:] * self._exists[:-1]) > 0
+        both = self._shifts
         for a in (self._sl, self._su):
             a[:-1] = np.where(both, a[1:], a[:-1])
         for a in (self._lam, self._t):

@@ -113,6 +113,13 @@ static void rows_transpose(const ripm_qp *qp, int k, const double *w, double *yu
 
 static double amax(double a, double b) { return a > b ? a : b; }
 
+/* whether side s (0 lower, 1 upper, 2/3 their slacks' bounds) of row i exists at stage k */
+static int row_on(const ripm_qp *qp, int k, int s, int i) {
+    double on = (s == 0 || s == 2) ? IDX(qp->mask_l, k, NC)[i] : IDX(qp->mask_u, k, NC)[i];
+    if (s >= 2) on *= IDX(qp->soft, k, NC)[i];
+    return on != 0.0;
+}
+
 /* Residuals of the iterate; returns mu, fills the norms; NaN anywhere -> NaN */
 static double residuals(const ripm_qp *qp, const ripm_iter *it, stage_ws *ws, ripm_stat *st, int *n_active) {
     int N = qp->N;
@@ -195,9 +202,7 @@ static double residuals(const ripm_qp *qp, const ripm_iter *it, stage_ws *ws, ri
             rs_max = amax(rs_max, amax(fabs(w->rs[0][i]), fabs(w->rs[1][i])));
             for (int s = 0; s < 4; s++) {
                 ri_max = amax(ri_max, fabs(w->rd[s][i]));
-                double on = (s == 0 || s == 2) ? ml[i] : mu_[i];
-                if (s >= 2) on *= so[i];
-                if (on != 0.0) {
+                if (row_on(qp, k, s, i)) {
                     double lt = lam[s * NC + i] * t[s * NC + i];
                     comp_sum += lt;
                     rc_max = amax(rc_max, fabs(lt));
@@ -214,12 +219,6 @@ static double residuals(const ripm_qp *qp, const ripm_iter *it, stage_ws *ws, ri
     double mu = m ? comp_sum / m : 0.0;
     if (!(rs_max == rs_max) || !(re_max == re_max) || !(ri_max == ri_max) || !(mu == mu)) return NAN;
     return mu;
-}
-
-static int row_on(const ripm_qp *qp, int k, int s, int i) {
-    double on = (s == 0 || s == 2) ? IDX(qp->mask_l, k, NC)[i] : IDX(qp->mask_u, k, NC)[i];
-    if (s >= 2) on *= IDX(qp->soft, k, NC)[i];
-    return on != 0.0;
 }
 
 /* Sigma, the reduced Hessians, and the Riccati factorisation; 0 on success */
