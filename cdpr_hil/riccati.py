@@ -3,10 +3,11 @@
 **Why.** HPIPM is the right algorithm for this QP (a Riccati-based interior-point method), but the copy of
 it inside the casadi wheel runs on BLASFEO's *generic* build, whose 4×4 reference kernels make one IPM
 iteration cost ≈ 0.35 ms at N = 100 and ≈ 0.6 ms at N = 200 on the development machine, and no optimised
-BLASFEO can be installed from PyPI. This module's IPM is the same method in ~500 lines of C whose stage
+BLASFEO can be installed from PyPI. This module's IPM is the same method in ~600 lines of C whose stage
 sizes (states, inputs, state boxes, general rows) are compile-time constants: every stage loop is a
 fixed-size loop that the compiler unrolls and vectorises for the machine it runs on (``-O3 -march=native``,
-built once into the :mod:`cdpr_hil.codegen` cache, keyed by the source, the sizes and the CPU).
+built once into the :mod:`cdpr_hil.codegen` cache, keyed by the source, the sizes and the CPU): ≈ 0.23 ms
+an iteration at N = 100 and ≈ 0.38 ms at N = 200 there.
 
 **The problem** (HPIPM's form, restricted to what the RTI builds, see :mod:`cdpr_hil.rti`): stage 0 has
 inputs only (s⁰ eliminated), stages 1..N states, every input boxed, the same state boxes on stages 1..N,
@@ -16,14 +17,22 @@ and offers the part of :class:`~cdpr_hil.hpipm.OcpQpSolver`'s interface that the
 ``data_view``, ``touch``, ``solve``, ``stats``, the trajectories, the warm starts); any other structure is
 refused with a clear error. HPIPM's tangential predictor and partial condensing are not offered.
 
-**The method.** Primal-dual, infeasible start, Mehrotra's predictor-corrector with one step length (0.995
-of the way to the boundary). Each row of a stage (input boxes, state boxes, general rows; lower and upper
-side; and the slacks' own bounds for soft rows) has a multiplier λ ≥ 0 and a slack t ≥ 0; the soft rows'
-slack variables are eliminated row by row, the bounds' barrier terms added to the stage Hessians, and the
-Newton step is a Riccati recursion on the stages (classical form: Cholesky of the 4×4 input block).
+**The method** (HPIPM's ``speed`` preset, which the RTI uses with HPIPM). Primal-dual, infeasible start,
+Mehrotra's predictor-corrector, made conditional as in HPIPM (where the corrected step would end with a
+larger average complementarity than twice the predictor's, the pure centring step is taken instead);
+separate step lengths for the primal variables and the multipliers, each 0.99 (short steps) to
+1 − 10⁻⁷ (nearly full ones) of the way to the boundary; λ and t floored at 10⁻¹⁶ after each step. Each
+row of a stage (input boxes, state boxes, general rows; lower and upper side; and the slacks' own bounds
+for soft rows) has a multiplier λ ≥ 0 and a slack t ≥ 0; the soft rows' slack variables are eliminated
+row by row, the bounds' barrier terms added to the stage Hessians, and the Newton step is a Riccati
+recursion in square-root form: the cost-to-go P = Lp Lpᵀ is carried by its Cholesky factor and never
+formed, so it stays positive semidefinite however large the barrier terms grow near convergence (the
+classical P = Q + AᵀPA − KᵀK lost that to cancellation: a tight solve of ``linear-jerk`` ended in a
+factorisation that was not positive definite). An input pivot that roundoff still takes to zero or below
+is floored at 10⁻¹⁵ of its diagonal, a state's is a direction P does not weigh.
 Exit on the same four residuals as HPIPM (stationarity, dynamics, inequalities, complementarity, each an
-infinity norm), status 0 converged, 1 iteration limit, 2 step too short, 3 NaN or a factorisation that
-is not positive definite. The starts are HPIPM's: cold (u = x = 0), primal (a given u, x: t from the rows,
+infinity norm), status 0 converged, 1 iteration limit, 2 step too short, 3 NaN or an input block that
+is not positive. The starts are HPIPM's: cold (u = x = 0), primal (a given u, x: t from the rows,
 floored at 0.1, λ = μ₀/t, soft slacks 1), hot (the whole stored iterate, λ and t floored at 10⁻⁹).
 tests/test_riccati.py checks its solutions against HPIPM's on the RTI's QPs.
 """
@@ -74,7 +83,7 @@ class _Arg(ctypes.Structure):
     _fields_ = [
         (name, _D)
         for name in (
-            "tol_stat", "tol_eq", "tol_ineq", "tol_comp", "mu0", "alpha_min", "tau", "lam_min", "t_min",
+            "tol_stat", "tol_eq", "tol_ineq", "tol_comp", "mu0", "alpha_min", "lt_floor", "lam_min", "t_min",
             "reg", "thr0",
         )
     ] + [("iter_max", ctypes.c_int), ("warm", ctypes.c_int)]  # fmt: skip
@@ -247,7 +256,7 @@ class RiccatiQpSolver:
         )
         self._arg = _Arg(
             tol_stat=tol_stat, tol_eq=tol_eq, tol_ineq=tol_ineq, tol_comp=tol_comp, mu0=mu0,
-            alpha_min=1e-12, tau=0.995, lam_min=lam0_min, t_min=t0_min, reg=1e-12, thr0=0.1,
+            alpha_min=1e-12, lt_floor=1e-16, lam_min=lam0_min, t_min=t0_min, reg=1e-12, thr0=0.1,
             iter_max=iter_max, warm=0,
         )  # fmt: skip
         self._stat = _Stat()

@@ -9,7 +9,8 @@
  *        lb - s_l <= row(u_k, x_k) <= ub + s_u,  s_l, s_u >= 0 (s only on soft rows)
  *
  * Rows of a stage, in this order: NU input boxes, NBX state boxes (on x[idxbx[i]]), NG general rows
- * C x + D u. Mehrotra's predictor-corrector, one step length for primal and dual variables. */
+ * C x + D u. Mehrotra's predictor-corrector (conditional, as HPIPM's), separate primal and dual step
+ * lengths, the Riccati recursion in square-root form. */
 #include <math.h>
 #include <string.h>
 
@@ -39,7 +40,7 @@ typedef struct {
 
 typedef struct {
     double tol_stat, tol_eq, tol_ineq, tol_comp;
-    double mu0, alpha_min, tau, lam_min, t_min, reg, thr0;
+    double mu0, alpha_min, lt_floor, lam_min, t_min, reg, thr0; /* lt_floor: of lambda, t in the iterations */
     int iter_max, warm; /* warm: 0 cold (u = x = 0), 1 primal (the given u, x), 3 hot (the whole iterate) */
 } ripm_arg;
 
@@ -50,7 +51,7 @@ typedef struct {
 
 /* workspace, per stage */
 typedef struct {
-    double P[NX][NX], p[NX];
+    double P[NX][NX], p[NX];                            /* P: Lp, the Cholesky factor of P */
     double L[NU][NU], K[NU][NX], kv[NU];
     double Ht_uu[NU][NU], Ht_ux[NU][NX], Ht_xx[NX][NX]; /* R, S, Q plus the rows' barrier terms */
     double gu[NU], gx[NX];                              /* reduced gradient of the Newton system */
@@ -221,6 +222,37 @@ static double residuals(const ripm_qp *qp, const ripm_iter *it, stage_ws *ws, ri
     return mu;
 }
 
+/* In-place lower Cholesky of the n x n matrix a (row stride lda), the first n_pd pivots those of a
+ * block that must be positive definite (the inputs'), the rest of one that may be semidefinite (P).
+ * Near convergence the barrier terms of active rows reach 1e12 and more, and a pivot of the inputs can
+ * cancel to roundoff (even below zero) although the block is positive definite: it is floored at PIVOT_REL
+ * times its diagonal (a regularised Newton step, as a modified Cholesky does). A state's pivot that small
+ * is a direction P does not weigh: its column is zero. 1 on NaN or a diagonal that is not positive. */
+#define PIVOT_REL 1e-15
+static int cholesky(double *a, int lda, int n, int n_pd) {
+    for (int j = 0; j < n; j++) {
+        double d0 = a[j * lda + j], d = d0;
+        for (int l = 0; l < j; l++) d -= a[j * lda + l] * a[j * lda + l];
+        if (!(d == d)) return 1;
+        if (j < n_pd) {
+            if (!(d0 > 0.0)) return 1;
+            if (!(d > 0.0)) d = PIVOT_REL * d0;
+        } else if (!(d > 0.0)) {
+            d = 0.0;
+        }
+        d = sqrt(d);
+        double inv = d > 0.0 ? 1.0 / d : 0.0;
+        a[j * lda + j] = d;
+        for (int i = j + 1; i < n; i++) {
+            double v = a[i * lda + j];
+            for (int l = 0; l < j; l++) v -= a[i * lda + l] * a[j * lda + l];
+            a[i * lda + j] = v * inv;
+        }
+        for (int i = 0; i < j; i++) a[i * lda + j] = 0.0;
+    }
+    return 0;
+}
+
 /* Sigma, the reduced Hessians, and the Riccati factorisation; 0 on success */
 static int factorize(const ripm_qp *qp, const ripm_iter *it, stage_ws *ws, double reg) {
     int N = qp->N;
@@ -272,69 +304,61 @@ static int factorize(const ripm_qp *qp, const ripm_iter *it, stage_ws *ws, doubl
             }
         }
     }
-    /* backward: P_N = Q~_N, then the stages */
+    /* backward, square-root form: P_k = Lp_k Lp_k' is never formed, so it stays positive semidefinite
+     * however large the barrier terms grow near convergence (the classical P = Q + A'PA - K'K loses that
+     * to cancellation). Stage k: M = [B'; A'] Lp_{k+1}, then the Cholesky factor of
+     * [R S; S' Q]~ + M M' is [L 0; K' Lp_k]. */
     memcpy(ws[N].P, ws[N].Ht_xx, sizeof ws[N].P);
+    if (cholesky(&ws[N].P[0][0], NX, NX, 0)) return 1;
     for (int k = N - 1; k >= 0; k--) {
         stage_ws *w = ws + k;
-        double (*P)[NX] = ws[k + 1].P;
+        double (*Lp)[NX] = ws[k + 1].P;
         const double *A = IDX(qp->A, k, NX * NX), *B = IDX(qp->B, k, NX * NU);
-        double PB[NX][NU], Ruu[NU][NU], Sux[NU][NX];
-        for (int i = 0; i < NX; i++)
-            for (int j = 0; j < NU; j++) {
+        double M[NU + NX][NX], H[NU + NX][NU + NX];
+        int n = (k > 0) ? NU + NX : NU; /* stage 0 has no state */
+        for (int i = 0; i < n; i++)
+            for (int j = 0; j < NX; j++) {
                 double a = 0.0;
-                for (int l = 0; l < NX; l++) a += P[i][l] * B[l * NU + j];
-                PB[i][j] = a;
+                if (i < NU)
+                    for (int l = j; l < NX; l++) a += B[l * NU + i] * Lp[l][j];
+                else
+                    for (int l = j; l < NX; l++) a += A[l * NX + (i - NU)] * Lp[l][j];
+                M[i][j] = a;
             }
+        for (int i = 0; i < n; i++)
+            for (int j = 0; j <= i; j++) {
+                double a;
+                if (i < NU) a = w->Ht_uu[i][j];
+                else if (j < NU) a = w->Ht_ux[j][i - NU];
+                else a = w->Ht_xx[i - NU][j - NU];
+                for (int l = 0; l < NX; l++) a += M[i][l] * M[j][l];
+                H[i][j] = a;
+            }
+        if (cholesky(&H[0][0], NU + NX, n, NU)) return 1;
         for (int i = 0; i < NU; i++)
-            for (int j = 0; j < NU; j++) {
-                double a = w->Ht_uu[i][j];
-                for (int l = 0; l < NX; l++) a += B[l * NU + i] * PB[l][j];
-                Ruu[i][j] = a;
-            }
-        /* Cholesky Ruu = L L' */
-        for (int j = 0; j < NU; j++) {
-            double d = Ruu[j][j];
-            for (int l = 0; l < j; l++) d -= w->L[j][l] * w->L[j][l];
-            if (!(d > 0.0)) return 1;
-            d = sqrt(d);
-            w->L[j][j] = d;
-            for (int i = j + 1; i < NU; i++) {
-                double a = Ruu[i][j];
-                for (int l = 0; l < j; l++) a -= w->L[i][l] * w->L[j][l];
-                w->L[i][j] = a / d;
-            }
-            for (int i = 0; i < j; i++) w->L[i][j] = 0.0;
-        }
+            for (int j = 0; j < NU; j++) w->L[i][j] = j <= i ? H[i][j] : 0.0;
         if (k == 0) break;
-        double PA[NX][NX];
-        for (int i = 0; i < NX; i++)
-            for (int j = 0; j < NX; j++) {
-                double a = 0.0;
-                for (int l = 0; l < NX; l++) a += P[i][l] * A[l * NX + j];
-                PA[i][j] = a;
-            }
         for (int i = 0; i < NU; i++)
-            for (int j = 0; j < NX; j++) {
-                double a = w->Ht_ux[i][j];
-                for (int l = 0; l < NX; l++) a += B[l * NU + i] * PA[l][j];
-                Sux[i][j] = a;
-            }
-        for (int c = 0; c < NX; c++)
-            for (int i = 0; i < NU; i++) {
-                double a = Sux[i][c];
-                for (int l = 0; l < i; l++) a -= w->L[i][l] * w->K[l][c];
-                w->K[i][c] = a / w->L[i][i];
-            }
+            for (int c = 0; c < NX; c++) w->K[i][c] = H[NU + c][i];
         for (int i = 0; i < NX; i++)
-            for (int j = i; j < NX; j++) {
-                double a = w->Ht_xx[i][j];
-                for (int l = 0; l < NX; l++) a += A[l * NX + i] * PA[l][j];
-                for (int l = 0; l < NU; l++) a -= w->K[l][i] * w->K[l][j];
-                w->P[i][j] = a;
-                w->P[j][i] = a;
-            }
+            for (int j = 0; j < NX; j++) w->P[i][j] = j <= i ? H[NU + i][NU + j] : 0.0;
     }
     return 0;
+}
+
+/* y = P v = Lp (Lp' v), Lp lower triangular */
+static void p_times(const double (*Lp)[NX], const double *v, double *y) {
+    double z[NX];
+    for (int j = 0; j < NX; j++) {
+        double a = 0.0;
+        for (int l = j; l < NX; l++) a += Lp[l][j] * v[l];
+        z[j] = a;
+    }
+    for (int i = 0; i < NX; i++) {
+        double a = 0.0;
+        for (int l = 0; l <= i; l++) a += Lp[i][l] * z[l];
+        y[i] = a;
+    }
 }
 
 /* The Newton step for the complementarity target r_m (per row; into dlam/dt/...); uses the factorisation */
@@ -366,11 +390,8 @@ static void newton_step(const ripm_qp *qp, const ripm_iter *it, stage_ws *ws) {
         stage_ws *w = ws + k, *wn = ws + k + 1;
         const double *A = IDX(qp->A, k, NX * NX), *B = IDX(qp->B, k, NX * NU);
         double h[NX], ru[NU];
-        for (int i = 0; i < NX; i++) {
-            double a = wn->p[i];
-            for (int l = 0; l < NX; l++) a += wn->P[i][l] * w->rdyn[l];
-            h[i] = a;
-        }
+        p_times((const double (*)[NX])wn->P, w->rdyn, h);
+        for (int i = 0; i < NX; i++) h[i] += wn->p[i];
         for (int i = 0; i < NU; i++) {
             double a = w->gu[i];
             for (int l = 0; l < NX; l++) a += B[l * NU + i] * h[l];
@@ -411,11 +432,8 @@ static void newton_step(const ripm_qp *qp, const ripm_iter *it, stage_ws *ws) {
             if (k > 0) for (int l = 0; l < NX; l++) a += A[i * NX + l] * w->dx[l];
             wn->dx[i] = a;
         }
-        for (int i = 0; i < NX; i++) {
-            double a = wn->p[i];
-            for (int l = 0; l < NX; l++) a += wn->P[i][l] * wn->dx[l];
-            w->dpi[i] = a;
-        }
+        p_times((const double (*)[NX])wn->P, wn->dx, w->dpi);
+        for (int i = 0; i < NX; i++) w->dpi[i] += wn->p[i];
     }
     for (int i = 0; i < NU; i++) ws[N].du[i] = 0.0;
     /* the rows: slacks, multipliers, t */
@@ -452,20 +470,36 @@ static void newton_step(const ripm_qp *qp, const ripm_iter *it, stage_ws *ws) {
     }
 }
 
-/* the largest step up to `limit` that keeps every active lambda and t >= 0 */
-static double step_length(const ripm_qp *qp, const ripm_iter *it, const stage_ws *ws, double limit) {
-    double alpha = limit;
+/* The largest steps (at most 1) that keep every active t >= 0 (primal) and every active lambda >= 0
+ * (dual): HPIPM's split step, the primal variables and the multipliers each go their own way. */
+static void step_lengths(const ripm_qp *qp, const ripm_iter *it, const stage_ws *ws, double *ap, double *ad) {
+    double a_p = 1.0, a_d = 1.0;
     for (int k = 0; k <= qp->N; k++) {
         const double *lam = IDX(it->lam, k, 4 * NC), *t = IDX(it->t, k, 4 * NC);
         for (int s = 0; s < 4; s++)
             for (int i = 0; i < NC; i++) {
                 if (ws[k].sig[s][i] == 0.0) continue;
                 double dl = ws[k].dlam[s][i], dt = ws[k].dt[s][i];
-                if (dl < 0.0 && alpha * dl < -lam[s * NC + i]) alpha = -lam[s * NC + i] / dl;
-                if (dt < 0.0 && alpha * dt < -t[s * NC + i]) alpha = -t[s * NC + i] / dt;
+                if (dl < 0.0 && a_d * dl < -lam[s * NC + i]) a_d = -lam[s * NC + i] / dl;
+                if (dt < 0.0 && a_p * dt < -t[s * NC + i]) a_p = -t[s * NC + i] / dt;
             }
     }
-    return alpha;
+    *ap = a_p;
+    *ad = a_d;
+}
+
+/* mean of (lambda + alpha dlambda)(t + alpha dt) over the m active pairs */
+static double mu_after(const ripm_qp *qp, const ripm_iter *it, const stage_ws *ws, double alpha, int m) {
+    double sum = 0.0;
+    for (int k = 0; k <= qp->N; k++) {
+        const double *lam = IDX(it->lam, k, 4 * NC), *t = IDX(it->t, k, 4 * NC);
+        const stage_ws *w = ws + k;
+        for (int s = 0; s < 4; s++)
+            for (int i = 0; i < NC; i++)
+                if (w->sig[s][i] != 0.0)
+                    sum += (lam[s * NC + i] + alpha * w->dlam[s][i]) * (t[s * NC + i] + alpha * w->dt[s][i]);
+    }
+    return m ? sum / m : 0.0;
 }
 
 static void initialise(const ripm_qp *qp, ripm_iter *it, const ripm_arg *arg) {
@@ -514,29 +548,36 @@ static void initialise(const ripm_qp *qp, ripm_iter *it, const ripm_arg *arg) {
     }
 }
 
-static void update(const ripm_qp *qp, ripm_iter *it, const stage_ws *ws, double alpha) {
+/* primal variables (u, x, soft slacks, t) by ap, multipliers (pi, lambda) by ad; active lambda and t
+ * floored at lt_floor, so roundoff cannot leave the interior */
+static void update(const ripm_qp *qp, ripm_iter *it, const stage_ws *ws, double ap, double ad, double lt_floor) {
     int N = qp->N;
     for (int k = 0; k <= N; k++) {
         const stage_ws *w = ws + k;
         double *u = IDX(it->u, k, NU), *x = IDX(it->x, k, NX);
         if (k < N) {
-            for (int i = 0; i < NU; i++) u[i] += alpha * w->du[i];
+            for (int i = 0; i < NU; i++) u[i] += ap * w->du[i];
             double *pi = IDX(it->pi, k, NX);
-            for (int i = 0; i < NX; i++) pi[i] += alpha * w->dpi[i];
+            for (int i = 0; i < NX; i++) pi[i] += ad * w->dpi[i];
         }
-        if (k > 0) for (int i = 0; i < NX; i++) x[i] += alpha * w->dx[i];
+        if (k > 0) for (int i = 0; i < NX; i++) x[i] += ap * w->dx[i];
         double *sl = IDX(it->sl, k, NC), *su = IDX(it->su, k, NC);
         double *lam = IDX(it->lam, k, 4 * NC), *t = IDX(it->t, k, 4 * NC);
         for (int i = 0; i < NC; i++) {
-            sl[i] += alpha * w->dsl[0][i];
-            su[i] += alpha * w->dsl[1][i];
+            sl[i] += ap * w->dsl[0][i];
+            su[i] += ap * w->dsl[1][i];
             for (int s = 0; s < 4; s++) {
-                lam[s * NC + i] += alpha * w->dlam[s][i];
-                t[s * NC + i] += alpha * w->dt[s][i];
+                if (w->sig[s][i] == 0.0) continue;
+                double l = lam[s * NC + i] + ad * w->dlam[s][i], tt = t[s * NC + i] + ap * w->dt[s][i];
+                lam[s * NC + i] = l > lt_floor ? l : lt_floor;
+                t[s * NC + i] = tt > lt_floor ? tt : lt_floor;
             }
         }
     }
 }
+
+/* HPIPM's fraction to the boundary: 0.99 of a short step, all but 1e-7 of a nearly full one */
+static double damped(double a) { return a * ((1.0 - a) * 0.99 + a * 0.9999999); }
 
 int ripm_solve(const ripm_qp *qp, ripm_iter *it, void *workspace, const ripm_arg *arg, ripm_stat *st) {
     int N = qp->N;
@@ -559,37 +600,43 @@ int ripm_solve(const ripm_qp *qp, ripm_iter *it, void *workspace, const ripm_arg
                 for (int i = 0; i < NC; i++) ws[k].rm[s][i] = lam[s * NC + i] * t[s * NC + i];
         }
         newton_step(qp, it, ws);
-        double alpha = step_length(qp, it, ws, 1.0);
-        double mu_aff = 0.0;
-        for (int k = 0; k <= N; k++) {
-            const double *lam = IDX(it->lam, k, 4 * NC), *t = IDX(it->t, k, 4 * NC);
-            stage_ws *w = ws + k;
-            for (int s = 0; s < 4; s++)
-                for (int i = 0; i < NC; i++) {
-                    w->dlam_aff[s][i] = w->dlam[s][i];
-                    w->dt_aff[s][i] = w->dt[s][i];
-                    if (w->sig[s][i] != 0.0)
-                        mu_aff += (lam[s * NC + i] + alpha * w->dlam[s][i]) * (t[s * NC + i] + alpha * w->dt[s][i]);
-                }
-        }
-        mu_aff = m ? mu_aff / m : 0.0;
+        double ap, ad;
+        step_lengths(qp, it, ws, &ap, &ad);
+        double mu_aff = mu_after(qp, it, ws, ap < ad ? ap : ad, m);
         double ratio = mu > 0.0 ? mu_aff / mu : 0.0;
         double sigma_mu = ratio * ratio * ratio * mu;
-        /* corrector: centring and the second-order term, same factorisation */
+        if (sigma_mu < arg->lt_floor) sigma_mu = arg->lt_floor;
         for (int k = 0; k <= N; k++) {
-            const double *lam = IDX(it->lam, k, 4 * NC), *t = IDX(it->t, k, 4 * NC);
             stage_ws *w = ws + k;
-            for (int s = 0; s < 4; s++)
-                for (int i = 0; i < NC; i++)
-                    w->rm[s][i] = w->sig[s][i] != 0.0
-                        ? lam[s * NC + i] * t[s * NC + i] + w->dlam_aff[s][i] * w->dt_aff[s][i] - sigma_mu
-                        : 0.0;
+            memcpy(w->dlam_aff, w->dlam, sizeof w->dlam);
+            memcpy(w->dt_aff, w->dt, sizeof w->dt);
         }
-        newton_step(qp, it, ws);
-        alpha = arg->tau * step_length(qp, it, ws, 1.0 / arg->tau); /* 0.995 of the way, at most 1 */
+        /* corrector: centring and the second-order term, same factorisation; then HPIPM's conditional
+         * corrector: where the second-order term made the step worse than the predictor's (mu after it
+         * over twice mu_aff), the pure centring step instead */
+        for (int pass = 0; pass < 2; pass++) {
+            for (int k = 0; k <= N; k++) {
+                const double *lam = IDX(it->lam, k, 4 * NC), *t = IDX(it->t, k, 4 * NC);
+                stage_ws *w = ws + k;
+                for (int s = 0; s < 4; s++)
+                    for (int i = 0; i < NC; i++)
+                        w->rm[s][i] = w->sig[s][i] != 0.0
+                            ? lam[s * NC + i] * t[s * NC + i] - sigma_mu
+                              + (pass == 0 ? w->dlam_aff[s][i] * w->dt_aff[s][i] : 0.0)
+                            : 0.0;
+            }
+            newton_step(qp, it, ws);
+            step_lengths(qp, it, ws, &ap, &ad);
+            if (pass == 1 || mu_after(qp, it, ws, ap < ad ? ap : ad, m) <= 2.0 * mu_aff) break;
+        }
         st->iter++;
+        double alpha = ap < ad ? ap : ad;
         if (alpha < arg->alpha_min) { st->status = 2; break; }
-        update(qp, it, ws, alpha);
+        if (alpha < 1.0) {
+            ap = damped(ap);
+            ad = damped(ad);
+        }
+        update(qp, it, ws, ap, ad, arg->lt_floor);
     }
     return st->status;
 }
