@@ -69,6 +69,11 @@ def _fly(args: argparse.Namespace, local_rig: bool) -> int:
             print("cdpr-hil: error: --rt-iter-max is an rti option", file=sys.stderr)
             return EXIT_USAGE
         solver_options["rt_iter_max"] = args.rt_iter_max
+    if args.qp_solver is not None:
+        if args.solver != "rti":
+            print("cdpr-hil: error: --qp-solver is an rti option", file=sys.stderr)
+            return EXIT_USAGE
+        solver_options["qp_solver"] = args.qp_solver
     opts = RunOptions(
         solver=args.solver,
         solver_options=solver_options,
@@ -204,6 +209,12 @@ def build_parser() -> argparse.ArgumentParser:
             default=None,
             metavar="K",
             help="rti: IPM iterations per step (default: the controller's budget, see rti.RT_ITER_MAX)",
+        )
+        p.add_argument(
+            "--qp-solver",
+            choices=["riccati", "hpipm"],
+            default=None,
+            help="rti: the QP solver (default: riccati, the compiled Riccati IPM; hpipm: HPIPM's C API)",
         )
         p.add_argument("--horizon", type=int, default=None, help="override the horizon N")
         p.add_argument("--step", type=float, default=None, help="override the control period h (s)")

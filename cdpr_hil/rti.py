@@ -1,8 +1,10 @@
-"""The real-time backend: a Gauss–Newton real-time iteration (RTI) with HPIPM, on the same :class:`Ocp`.
+"""The real-time backend: a Gauss–Newton real-time iteration (RTI) on the same :class:`Ocp`.
 
 Each control step solves one QP: the OCP linearised along the controller's guess (the previous plan shifted
-by one stage), its cost by the Gauss–Newton Hessian of the sum of squares, solved by HPIPM's Riccati-based
-interior-point method. The full step is taken: the QP's solution is the new plan. Iterated at a fixed s⁰
+by one stage), its cost by the Gauss–Newton Hessian of the sum of squares, solved by a Riccati-based
+interior-point method: by default the compiled one of :mod:`cdpr_hil.riccati` (HPIPM's method for this
+QP's structure, 0.6× HPIPM's cost per iteration here), or HPIPM itself (``qp_solver="hpipm"``, through
+its C API, :mod:`cdpr_hil.hpipm`; the advanced step and partial condensing below need it). The full step is taken: the QP's solution is the new plan. Iterated at a fixed s⁰
 this is an SQP method whose fixed points are the KKT points of the IPOPT problem (tests/test_rti.py).
 
 **The QP.** Absolute variables, so the bounds are constants and the previous iterate is a meaningful start::
@@ -50,7 +52,11 @@ budget: analytic-jerk 4 / 5 / 6 / 10 → +1.3·10⁻³ / +5.0·10⁻⁴ / +1.9·
 / 4 / 6 → +6.6·10⁻³ / +7.2·10⁻⁴ / +3.3·10⁻⁴ / +2·10⁻⁸; no-jerk 4 / 5 / 6 → +1.3·10⁻³ / +3.3·10⁻⁴ /
 +4.4·10⁻⁵; jerk-bounds 6 / 8 / 9 / 10 → +1.7·10⁻² / +7.5·10⁻³ / −1.6·10⁻⁴ / +9.7·10⁻⁴ (its bound is active
 without a jerk cost to smooth it; not monotone); dynamic 2 / 3 → +6·10⁻⁶ / +4.8·10⁻⁶ on the circle and
-+1.2·10⁻³ / +5.8·10⁻⁴ point-to-point.
++1.2·10⁻³ / +5.8·10⁻⁴ point-to-point. Those are HPIPM's; the Riccati IPM's (the same sweep, 2026-12-13):
+analytic-jerk 4 / 5 / 6 → +1.5·10⁻³ / +6.5·10⁻⁴ / +3.5·10⁻⁴; linear-jerk 2 / 3 / 4 → +4.5·10⁻³ /
++2.3·10⁻⁴ / +4.0·10⁻⁴; no-jerk 4 / 5 / 6 → +9.8·10⁻⁴ / +2.6·10⁻⁴ / +1.4·10⁻⁴; jerk-bounds 7 / 8 / 9 /
+10 / 11 / 13 → +4.9·10⁻³ / +2.6·10⁻³ / +1.7·10⁻³ / +9.7·10⁻⁴ / +5.8·10⁻⁴ / +1.2·10⁻⁴; dynamic 2 / 3 →
++7·10⁻⁶ / +4·10⁻⁶ (circle), +7.9·10⁻⁴ / +4.6·10⁻⁴ (point-to-point).
 With ``rt_feas_tol`` set the iterate is used only if its equality and inequality residuals are below it
 (the IPM's iterates are interior, so only those can be off), else the IPM goes on: the earlier default
 (10 iterations, 10⁻⁴), at most +3.5·10⁻⁴ but still p99 10-17 iterations.
@@ -113,15 +119,20 @@ SCALED_PENALTY = 10.0
 # The cost is scaled so that its largest weight is this (gradients O(10) instead of O(10³)).
 SCALED_COST_WEIGHT = 10.0
 
-# IPM iterations of a hot-started QP per step, by controller (see "Real-time budget" above): the smallest
-# swept that keeps the closed-loop cost within 0.1 % of IPOPT's on the paper's case.
-RT_ITER_MAX = {"analytic-jerk": 5, "linear-jerk": 3, "no-jerk": 5, "jerk-bounds": 9, "dynamic": 3}
+# IPM iterations of a hot-started QP per step, by QP solver and controller (see "Real-time budget" above):
+# the smallest swept that keeps the closed-loop cost within 0.1 % of IPOPT's on the paper's case. The two
+# solvers' iterates differ (their hot starts and step rules are alike, not equal), so each has its own.
+RT_ITER_MAX = {
+    "riccati": {"analytic-jerk": 5, "linear-jerk": 3, "no-jerk": 5, "jerk-bounds": 10, "dynamic": 2},
+    "hpipm": {"analytic-jerk": 5, "linear-jerk": 3, "no-jerk": 5, "jerk-bounds": 9, "dynamic": 3},
+}
 
 
-def real_time_budget(variant: str) -> int:
-    """The IPM iterations a hot-started QP of ``variant`` gets per step (:data:`RT_ITER_MAX`)."""
+def real_time_budget(variant: str, qp_solver: str = "riccati") -> int:
+    """The IPM iterations a hot-started QP of ``variant`` gets per step with ``qp_solver``
+    (:data:`RT_ITER_MAX`)."""
     try:
-        return RT_ITER_MAX[variant]
+        return RT_ITER_MAX[qp_solver][variant]
     except KeyError:
         raise ValueError(f"no real-time budget for variant {variant!r}: pass rt_iter_max") from None
 
@@ -280,24 +291,26 @@ class _Ahead:
 
 
 class RtiBackend:
-    """One scaled Gauss–Newton QP per step, by HPIPM, hot-started; see the module docstring.
+    """One scaled Gauss–Newton QP per step, hot-started; see the module docstring.
 
     Options: ``mode`` (HPIPM preset; ``speed_abs`` stops on complementarity alone, which a hot start
     satisfies before any iteration, so it is refused), ``iter_max``, the IPM tolerances (in scaled units,
     see :class:`QpScaling`), ``warm_start`` (``hot``, ``primal`` or ``cold``), the start-up SQP
     (``init_sqp_iterations`` QPs at most, until the inputs move less than ``init_sqp_tol``, N·m/s), and the
     real-time budget of a hot-started QP: after ``rt_iter_max`` IPM iterations (``"auto"``: the
-    controller's entry in :data:`RT_ITER_MAX`; ``None``: no budget) its iterate is used, its applied input
-    projected onto stage 0's constraints, or, with ``rt_feas_tol`` (scaled units) set, only if its
-    equality and inequality residuals are below it; else the IPM goes on to ``iter_max``.
+    controller's entry in :data:`RT_ITER_MAX` for the QP solver; ``None``: no budget) its iterate is
+    used, its applied input projected onto stage 0's constraints, or, with ``rt_feas_tol`` (scaled
+    units) set, only if its equality and inequality residuals are below it; else the IPM goes on to
+    ``iter_max``.
     ``advanced_step`` and ``predict_goal_changes``: see the module docstring (they act only when the
     caller runs :meth:`prepare_next` after each command).
     ``condensing_block``: the QP's partial condensing into blocks of that many stages (see the module
-    docstring; ``None``, the default: the IPM on the full-space QP). ``qp_solver``: ``"hpipm"`` (the
-    default) or ``"riccati"`` (:mod:`cdpr_hil.riccati`, compiled for the QP's sizes: half HPIPM's cost
-    per iteration here, no advanced step or condensing; README, *Benchmarks*). ``qp_options``: further
-    :class:`~cdpr_hil.hpipm.OcpQpSolver` keywords (``ric_alg``, ``pred_corr``, ``split_step``,
-    ``lam0_min``, ``t0_min``, ``mu0``, ...), for experiments.
+    docstring; ``None``, the default: the IPM on the full-space QP). ``qp_solver``: ``"riccati"``
+    (:mod:`cdpr_hil.riccati`, compiled for the QP's sizes: 0.6× HPIPM's cost per iteration here; README,
+    *Benchmarks*), ``"hpipm"`` (HPIPM's C API, which also has the advanced step, partial condensing and
+    the ``mode`` presets) or ``"auto"`` (the default: riccati, unless one of those three asks for
+    HPIPM). ``qp_options``: further keywords of the chosen solver's class (for HPIPM ``ric_alg``,
+    ``pred_corr``, ``split_step``, ...; for both ``lam0_min``, ``t0_min``, ``mu0``), for experiments.
     """
 
     name = "rti"
@@ -320,7 +333,7 @@ class RtiBackend:
         tol_ineq: float = 1e-6,
         tol_comp: float = 1e-5,
         condensing_block: int | None = None,
-        qp_solver: str = "hpipm",
+        qp_solver: str = "auto",
         qp_options: dict[str, object] | None = None,
         log: Callable[[str], None] | None = None,
     ) -> None:
@@ -336,11 +349,6 @@ class RtiBackend:
         self._warm = warm_start
         self._init_sqp, self._init_sqp_tol = max(1, int(init_sqp_iterations)), float(init_sqp_tol)
         self._tols = {"tol_stat": tol_stat, "tol_eq": tol_eq, "tol_ineq": tol_ineq, "tol_comp": tol_comp}
-        if rt_iter_max == "auto":
-            rt_iter_max = real_time_budget(ocp.spec.variant)
-        elif isinstance(rt_iter_max, str):
-            raise ValueError(f"rt_iter_max must be an int, 'auto' or None, got {rt_iter_max!r}")
-        self._rt_iter_max = None if rt_iter_max is None else int(rt_iter_max)
         self._iter_max = int(iter_max)
         self._advanced = bool(advanced_step)
         self._predict_goals = bool(predict_goal_changes)
@@ -361,7 +369,17 @@ class RtiBackend:
             nsg=[soft_path.size] * n_stages + [0],
         )
         level = {"hot": "hot", "primal": "primal", "cold": False}[warm_start]
+        if qp_solver == "auto":
+            needs_hpipm = advanced_step or condensing_block is not None or mode != "speed"
+            qp_solver = "hpipm" if needs_hpipm else "riccati"
+        if qp_solver not in RT_ITER_MAX:
+            raise ValueError(f"qp_solver must be 'auto', 'riccati' or 'hpipm', got {qp_solver!r}")
         self.qp_solver = qp_solver
+        if rt_iter_max == "auto":
+            rt_iter_max = real_time_budget(ocp.spec.variant, qp_solver)
+        elif isinstance(rt_iter_max, str):
+            raise ValueError(f"rt_iter_max must be an int, 'auto' or None, got {rt_iter_max!r}")
+        self._rt_iter_max = None if rt_iter_max is None else int(rt_iter_max)
         qp: OcpQpSolver | RiccatiQpSolver
         if qp_solver == "riccati":
             if advanced_step or condensing_block is not None:
@@ -376,7 +394,7 @@ class RtiBackend:
                 **self._tols,
                 **(qp_options or {}),  # type: ignore[arg-type]
             )
-        elif qp_solver == "hpipm":
+        else:
             qp = OcpQpSolver(
                 dims,
                 mode=mode,
@@ -386,8 +404,6 @@ class RtiBackend:
                 **self._tols,  # type: ignore[arg-type]
                 **(qp_options or {}),  # type: ignore[arg-type]
             )
-        else:
-            raise ValueError(f"qp_solver must be 'hpipm' or 'riccati', got {qp_solver!r}")
         self.qp = qp
 
         # Constant data: indices, boxes (scaled), penalties (scaled, see QpScaling).

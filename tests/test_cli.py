@@ -84,23 +84,30 @@ def test_sim_records_telemetry_for_every_step(tmp_path: Path) -> None:
     assert all(rows[f"plots/torque/{i}"] == steps for i in range(1, 5))
 
 
-def test_sim_passes_the_real_time_budget_and_refuses_it_for_ipopt(monkeypatch, capsys) -> None:
+def test_sim_passes_the_budget_and_qp_solver_and_refuses_them_for_ipopt(monkeypatch, capsys) -> None:
     from cdpr_hil import rti
 
-    budgets = []
+    built = []
     init = rti.RtiBackend.__init__
 
     def spy(self, *args, **kwargs):
         init(self, *args, **kwargs)
-        budgets.append(self._rt_iter_max)
+        built.append((self._rt_iter_max, self.qp_solver))
 
     monkeypatch.setattr(rti.RtiBackend, "__init__", spy)
     argv = ["sim", "--variant", "no-jerk", "--horizon", "20", "--duration", "0.05"]
     assert main([*argv, "--rt-iter-max", "2"]) == 0
     assert main(argv) == 0
-    assert budgets == [2, rti.RT_ITER_MAX["no-jerk"]]
+    assert main([*argv, "--qp-solver", "hpipm"]) == 0
+    assert built == [
+        (2, "riccati"),
+        (rti.RT_ITER_MAX["riccati"]["no-jerk"], "riccati"),
+        (rti.RT_ITER_MAX["hpipm"]["no-jerk"], "hpipm"),
+    ]
     assert main([*argv, "--solver", "ipopt", "--rt-iter-max", "2"]) == EXIT_USAGE
     assert "--rt-iter-max is an rti option" in capsys.readouterr().err
+    assert main([*argv, "--solver", "ipopt", "--qp-solver", "hpipm"]) == EXIT_USAGE
+    assert "--qp-solver is an rti option" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main([*argv, "--rt-iter-max", "0"])
 

@@ -301,8 +301,12 @@ def test_the_applied_input_is_projected_into_stage_0s_rows_and_its_next_state_fo
 def test_the_default_budget_is_the_controllers_and_an_unknown_one_is_refused(cfg: RigConfig) -> None:
     from cdpr_hil.rti import RT_ITER_MAX, real_time_budget
 
-    assert set(RT_ITER_MAX) == {"analytic-jerk", "linear-jerk", "jerk-bounds", "no-jerk", "dynamic"}
-    assert real_time_budget("jerk-bounds") > real_time_budget("analytic-jerk")
+    for qp_solver, budgets in RT_ITER_MAX.items():
+        assert set(budgets) == {"analytic-jerk", "linear-jerk", "jerk-bounds", "no-jerk", "dynamic"}
+        assert real_time_budget("jerk-bounds", qp_solver) > real_time_budget("analytic-jerk", qp_solver)
+    ocp = Ocp(cfg, OcpSpec.aerial("jerk-bounds", horizon=10))
+    assert RtiBackend(ocp)._rt_iter_max == RT_ITER_MAX["riccati"]["jerk-bounds"]
+    assert RtiBackend(ocp, qp_solver="hpipm")._rt_iter_max == RT_ITER_MAX["hpipm"]["jerk-bounds"]
     with pytest.raises(ValueError, match="rt_iter_max"):
         RtiBackend(Ocp(cfg, OcpSpec.aerial("no-jerk", horizon=10)), rt_iter_max="fast")
 

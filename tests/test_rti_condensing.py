@@ -62,7 +62,7 @@ def test_condensed_sizes_are_hpipms_and_the_documented_ones(cfg: RigConfig) -> N
     assert sizes["nbx"] == [d.nbx[b[0]] for b in blocks]  # later states' boxes become general rows
     assert sizes["ng"] == [d.ng[b[0]] + sum(d.ng[k] + d.nbx[k] for k in b[1:]) for b in blocks]
     assert sizes["ns"] == [sum(d.ns[k] for k in b) for b in blocks]
-    assert RtiBackend(ocp, condensing_block=None).qp.condensed_sizes is None
+    assert RtiBackend(ocp, condensing_block=None, qp_solver="hpipm").qp.condensed_sizes is None
 
 
 def test_the_condensed_iterate_survives_expand_and_gather(cfg: RigConfig) -> None:
