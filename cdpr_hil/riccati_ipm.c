@@ -225,9 +225,10 @@ static double residuals(const ripm_qp *qp, const ripm_iter *it, stage_ws *ws, ri
 /* In-place lower Cholesky of the n x n matrix a (row stride lda), the first n_pd pivots those of a
  * block that must be positive definite (the inputs'), the rest of one that may be semidefinite (P).
  * Near convergence the barrier terms of active rows reach 1e12 and more, and a pivot of the inputs can
- * cancel to roundoff (even below zero) although the block is positive definite: it is floored at PIVOT_REL
- * times its diagonal (a regularised Newton step, as a modified Cholesky does). A state's pivot that small
- * is a direction P does not weigh: its column is zero. 1 on NaN or a diagonal that is not positive. */
+ * cancel to zero or below although the block is positive definite: such a pivot is floored at PIVOT_REL
+ * times its diagonal (a regularised Newton step, as a modified Cholesky does). A state's pivot that is
+ * not positive is a direction P does not weigh: its column is zero. 1 on NaN or an input diagonal that is
+ * not positive. */
 #define PIVOT_REL 1e-15
 static int cholesky(double *a, int lda, int n, int n_pd) {
     for (int j = 0; j < n; j++) {

@@ -4,8 +4,9 @@ Each control step solves one QP: the OCP linearised along the controller's guess
 by one stage), its cost by the Gauss–Newton Hessian of the sum of squares, solved by a Riccati-based
 interior-point method: by default the compiled one of :mod:`cdpr_hil.riccati` (HPIPM's method for this
 QP's structure, 0.6× HPIPM's cost per iteration here), or HPIPM itself (``qp_solver="hpipm"``, through
-its C API, :mod:`cdpr_hil.hpipm`; the advanced step and partial condensing below need it). The full step is taken: the QP's solution is the new plan. Iterated at a fixed s⁰
-this is an SQP method whose fixed points are the KKT points of the IPOPT problem (tests/test_rti.py).
+its C API, :mod:`cdpr_hil.hpipm`; the advanced step and partial condensing below need it). The full
+step is taken: the QP's solution is the new plan. Iterated at a fixed s⁰ this is an SQP method whose
+fixed points are the KKT points of the IPOPT problem (tests/test_rti.py).
 
 **The QP.** Absolute variables, so the bounds are constants and the previous iterate is a meaningful start::
 

@@ -87,15 +87,21 @@ def first_problem(cfg: RigConfig, spec: OcpSpec) -> tuple[Ocp, np.ndarray, np.nd
 # ------------------------------------------------------------------------------------------ the same problem
 
 
+@pytest.mark.parametrize("qp_solver", ["riccati", "hpipm"])
 @pytest.mark.parametrize("variant", ["analytic-jerk", "linear-jerk"])
-def test_sqp_at_a_fixed_state_converges_to_the_ipopt_solution(cfg: RigConfig, variant: str) -> None:
+def test_sqp_at_a_fixed_state_converges_to_the_ipopt_solution(
+    cfg: RigConfig, variant: str, qp_solver: str
+) -> None:
     """The RTI's QP is the IPOPT problem's Gauss–Newton SQP step: iterated at a fixed s⁰ (the start-up
-    SQP), it converges to IPOPT's KKT point, soft bounds, scaling and s⁰ elimination included."""
+    SQP), it converges to IPOPT's KKT point, soft bounds, scaling and s⁰ elimination included. At these
+    tolerances the barrier terms reach 1e12: the classical Riccati form failed on linear-jerk here."""
     ocp, s0, goals, controller = first_problem(cfg, OcpSpec.aerial(variant, horizon=30))
     guess = controller.initial_guess(s0)
     ref = IpoptBackend(ocp, tol=1e-12).solve(s0, goals, guess)
     tight = {"tol_stat": 1e-10, "tol_eq": 1e-10, "tol_ineq": 1e-10, "tol_comp": 1e-10}
-    rti = RtiBackend(ocp, init_sqp_iterations=60, init_sqp_tol=1e-11, iter_max=100, **tight)
+    rti = RtiBackend(
+        ocp, init_sqp_iterations=60, init_sqp_tol=1e-11, iter_max=100, qp_solver=qp_solver, **tight
+    )
     result = rti.solve(s0, goals, guess)
     assert ref.success and result.success
     np.testing.assert_allclose(result.plan.inputs, ref.plan.inputs, atol=1e-6)

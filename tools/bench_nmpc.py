@@ -25,7 +25,7 @@ set sees the same machine load; it reports each set's step (wall and CPU) and it
 the first set's, step by step (median) and at p99, and ``--json`` writes the same figures. Costs need each
 set's own closed loop: run without ``--variant`` (or pass the options with ``--condensing-block``) for those.
 
-    python tools/bench_nmpc.py --case dynamic-circle --variant base={} --variant cb3='{"condensing_block": 3}'
+    python tools/bench_nmpc.py --case dynamic-circle --variant base={} --variant h='{"qp_solver": "hpipm"}'
 """
 
 from __future__ import annotations
