@@ -383,9 +383,10 @@ class RtiBackend:
         self._rt_iter_max = None if rt_iter_max is None else int(rt_iter_max)
         qp: OcpQpSolver | RiccatiQpSolver
         if qp_solver == "riccati":
-            if advanced_step or condensing_block is not None:
+            if advanced_step or condensing_block is not None or mode != "speed":
                 raise ValueError(
-                    "qp_solver 'riccati' has no tangential predictor or partial condensing: use hpipm"
+                    "qp_solver 'riccati' has no tangential predictor, partial condensing or HPIPM mode "
+                    "presets: use hpipm"
                 )
             qp = RiccatiQpSolver(
                 dims,

@@ -137,10 +137,14 @@ def test_bad_input_is_refused_with_a_clear_error() -> None:
         solver.set("idxbu", 0, np.arange(NU)[::-1])
     with pytest.raises(ValueError, match="soft input boxes"):
         RiccatiQpSolver(dims_for(NG, True)).set("idxs", 0, np.array([0, 1, 2]))
-    with pytest.raises(ValueError, match="tangential predictor"):
-        RtiBackend(
-            Ocp(RigConfig(), OcpSpec.aerial("no-jerk", horizon=10)), qp_solver="riccati", advanced_step=True
-        )
+    ocp = Ocp(RigConfig(), OcpSpec.aerial("no-jerk", horizon=10))
+    for hpipm_only in ({"advanced_step": True}, {"condensing_block": 3}, {"mode": "balance"}):
+        with pytest.raises(ValueError, match="tangential predictor"):
+            RtiBackend(ocp, qp_solver="riccati", **hpipm_only)  # type: ignore[arg-type]
+        assert RtiBackend(ocp, **hpipm_only).qp_solver == "hpipm"  # type: ignore[arg-type]
+    assert RtiBackend(ocp).qp_solver == "riccati"
+    with pytest.raises(ValueError, match="qp_solver must be"):
+        RtiBackend(ocp, qp_solver="osqp")
 
 
 # ---------------------------------------------------------------------------------------------- in the RTI
