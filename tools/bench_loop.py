@@ -4,7 +4,8 @@ Reports, per controller: cycle jitter, the rig's answer time (SYNC out → last 
 latency (last encoder frame in → last torque frame out), deadline misses, solve overruns, fallbacks and
 faults; prints a Markdown table and writes JSON.
 
-    python tools/bench_loop.py [--duration 60] [--quick] [--solver rti] [--rig process|thread] [--json F]
+    python tools/bench_loop.py [--duration 60] [--quick] [--solver rti] [--rt-iter-max K]
+        [--qp-solver riccati|hpipm] [--rig process|thread] [--case NAME]... [--json F]
 
 ``--rig process`` (the default where it can run) puts the virtual rig in its own process, as the real
 winches are: ``cdpr-hil rig-sim`` and ``cdpr-hil sim --external-rig`` over ``vcan0`` where it exists,
@@ -52,8 +53,9 @@ def process_bus() -> tuple[str, str, bool] | None:
 
 
 def fly_two_processes(
-    name: str, duration_s: float, solver: str, bus: tuple[str, str, bool], rt_iter_max: int | None = None
+    name: str, duration_s: float, solver: str, bus: tuple[str, str, bool], rti: dict | None = None
 ) -> dict:
+    """``rti``: the RTI's ``rt_iter_max`` and ``qp_solver`` where given (the CLI's flags)."""
     interface, channel, netns = bus
     scenario, variant = CLI_CASES[name]
     step_s = paper_cases()[name].spec.step_s
@@ -61,14 +63,14 @@ def fly_two_processes(
     with tempfile.TemporaryDirectory(prefix="bench-loop-") as tmp:
         work = Path(tmp)
         flags = f"--interface {interface} --channel {channel}"
-        budget = "" if rt_iter_max is None else f"--rt-iter-max {rt_iter_max}"
+        rti_flags = " ".join(f"--{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in (rti or {}).items())
         script = f"""
 {NETNS_SETUP if netns else "true"}
 {py} -m cdpr_hil rig-sim {flags} --clock realtime --period {step_s} 2> {work}/rig.err &
 RIG=$!
 for i in $(seq 100); do grep -q ready {work}/rig.err && break; sleep 0.1; done
 {py} -m cdpr_hil sim {flags} --external-rig --clock realtime --scenario {scenario} --variant {variant} \
-    --solver {solver} {budget} --duration {duration_s} --summary {work}/ctl.json > {work}/ctl.out 2>&1
+    --solver {solver} {rti_flags} --duration {duration_s} --summary {work}/ctl.json > {work}/ctl.out 2>&1
 kill -INT $RIG; wait $RIG
 """
         cmd = ["unshare", "-n", "sh", "-c", script] if netns else ["sh", "-c", script]
@@ -79,12 +81,18 @@ kill -INT $RIG; wait $RIG
         return json.loads(summary.read_text())
 
 
-def fly_in_process(name: str, duration_s: float, solver: str, rt_iter_max: int | None = None) -> dict:
+def fly_in_process(name: str, duration_s: float, solver: str, rti: dict | None = None) -> dict:
     cfg = RigConfig()
     case = paper_cases()[name]
-    budget = {} if rt_iter_max is None else {"rt_iter_max": rt_iter_max}
-    options = RunOptions(solver=solver, clock="realtime", signals=False, solver_options=budget)
+    options = RunOptions(solver=solver, clock="realtime", signals=False, solver_options=dict(rti or {}))
     return fly(cfg, case.spec, case.goal(cfg), duration_s, options, log=lambda m: None)
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be ≥ 1, got {value}")
+    return value
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,10 +102,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--solver", default="rti")
     p.add_argument(
         "--rt-iter-max",
-        type=int,
+        type=_positive_int,
         default=None,
         metavar="K",
         help="rti: IPM iterations per step (default: each controller's budget)",
+    )
+    p.add_argument(
+        "--qp-solver",
+        choices=["riccati", "hpipm"],
+        default=None,
+        help="rti: the QP solver (default: the backend's, riccati)",
     )
     p.add_argument(
         "--rig",
@@ -116,19 +130,24 @@ def main(argv: list[str] | None = None) -> int:
     where = f"{bus[0]} {bus[1]}" + (" in a network namespace" if bus[2] else "") if bus else "in-process"
     print(f"bench_loop: rig in its own process over {where}" if bus else "bench_loop: rig in-process",
           file=sys.stderr)  # fmt: skip
+    if args.solver != "rti" and (args.rt_iter_max is not None or args.qp_solver is not None):
+        p.error("--rt-iter-max and --qp-solver are rti options")
+    given = {"rt_iter_max": args.rt_iter_max, "qp_solver": args.qp_solver}
+    rti = {k: v for k, v in given.items() if v is not None}
     names = args.case or list(paper_cases())
     rows = []
     for name in names:
         t0 = time.perf_counter()
         if bus is not None:
-            s = fly_two_processes(name, duration, args.solver, bus, args.rt_iter_max)
+            s = fly_two_processes(name, duration, args.solver, bus, rti)
         else:
-            s = fly_in_process(name, duration, args.solver, args.rt_iter_max)
+            s = fly_in_process(name, duration, args.solver, rti)
         rows.append(
             {
                 "case": name,
                 "solver": args.solver,
                 "rt_iter_max": args.rt_iter_max,
+                "qp_solver": args.qp_solver,
                 "rig": rig,
                 "period_ms": paper_cases()[name].spec.step_s * 1e3,
                 "steps": s["steps"],
