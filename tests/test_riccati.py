@@ -96,6 +96,25 @@ def test_random_qps_have_hpipms_solution(ng: int, soft: bool) -> None:
             np.testing.assert_allclose(value, theirs.lam(k)[name], rtol=0, atol=1e-6, err_msg=f"{name}[{k}]")
 
 
+def test_iteration_counts_are_hpipms_on_box_qps() -> None:
+    """The same method as HPIPM's ``speed`` preset (the one the RTI uses): on QPs with boxes only (no
+    general rows, where their linear algebra could differ at a collapsed μ), the iteration counts are
+    HPIPM's to within one. Before its step rules (one step length, a fixed 0.995 fraction, no
+    conditional corrector) they were not, and the RTI's hot starts behaved differently."""
+    dims = dims_for(0, False)
+    counts = []
+    for seed in range(1, 9):
+        ours = RiccatiQpSolver(dims, iter_max=50, **TIGHT)
+        theirs = OcpQpSolver(dims, mode="speed", iter_max=50, warm_start=False, **TIGHT)
+        for solver in (ours, theirs):
+            random_qp(solver, 0, False, seed=seed)
+            assert solver.solve() == 0, (seed, solver.stats)
+        assert ours.stats is not None and theirs.stats is not None
+        counts.append((ours.stats.iterations, theirs.stats.iterations))
+    assert all(abs(a - b) <= 1 for a, b in counts), counts
+    assert sum(a == b for a, b in counts) >= len(counts) // 2, counts
+
+
 def test_equality_only_qp_is_one_newton_step() -> None:
     dims = dims_for(0, False)
     solver = RiccatiQpSolver(dims, **TIGHT)
