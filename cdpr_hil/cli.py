@@ -64,16 +64,14 @@ def _fly(args: argparse.Namespace, local_rig: bool) -> int:
     goal = goal_from_name(args.scenario, start_m=cfg.home.position_m)
     spec = _spec_for(args, goal)
     solver_options = {}
-    if args.rt_iter_max is not None:
+    for option in ("rt_iter_max", "qp_solver"):
+        value = getattr(args, option)
+        if value is None:
+            continue
         if args.solver != "rti":
-            print("cdpr-hil: error: --rt-iter-max is an rti option", file=sys.stderr)
+            print(f"cdpr-hil: error: --{option.replace('_', '-')} is an rti option", file=sys.stderr)
             return EXIT_USAGE
-        solver_options["rt_iter_max"] = args.rt_iter_max
-    if args.qp_solver is not None:
-        if args.solver != "rti":
-            print("cdpr-hil: error: --qp-solver is an rti option", file=sys.stderr)
-            return EXIT_USAGE
-        solver_options["qp_solver"] = args.qp_solver
+        solver_options[option] = value
     opts = RunOptions(
         solver=args.solver,
         solver_options=solver_options,

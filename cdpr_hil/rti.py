@@ -370,8 +370,9 @@ class RtiBackend:
             nsg=[soft_path.size] * n_stages + [0],
         )
         level = {"hot": "hot", "primal": "primal", "cold": False}[warm_start]
+        # what only HPIPM offers: its tangential predictor, partial condensing and mode presets
+        needs_hpipm = advanced_step or condensing_block is not None or mode != "speed"
         if qp_solver == "auto":
-            needs_hpipm = advanced_step or condensing_block is not None or mode != "speed"
             qp_solver = "hpipm" if needs_hpipm else "riccati"
         if qp_solver not in RT_ITER_MAX:
             raise ValueError(f"qp_solver must be 'auto', 'riccati' or 'hpipm', got {qp_solver!r}")
@@ -383,7 +384,7 @@ class RtiBackend:
         self._rt_iter_max = None if rt_iter_max is None else int(rt_iter_max)
         qp: OcpQpSolver | RiccatiQpSolver
         if qp_solver == "riccati":
-            if advanced_step or condensing_block is not None or mode != "speed":
+            if needs_hpipm:
                 raise ValueError(
                     "qp_solver 'riccati' has no tangential predictor, partial condensing or HPIPM mode "
                     "presets: use hpipm"
